@@ -1,0 +1,35 @@
+# Two commands set everything up on a fresh machine: `make demo` and `make test`.
+# Both create .venv and install the project with its dependencies; the stamp file makes a second
+# run install nothing unless pyproject.toml changed.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.flightfuse-installed
+SAMPLE := data/sample
+
+export DVC_NO_ANALYTICS := 1
+
+.PHONY: install demo test bench clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check --upgrade pip
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[test]'
+	touch $(STAMP)
+
+demo: install
+	$(BIN)/python -m stages.simulate
+	$(BIN)/flightfuse inspect $(SAMPLE)/static.mcap
+	$(BIN)/flightfuse inspect $(SAMPLE)/flight.mcap
+	@echo "sample logs and their truth files are in $(SAMPLE)/"
+
+test: install
+	$(BIN)/python -m pytest -q
+
+bench: install
+	$(BIN)/python benchmarks/run_all.py
+
+clean:
+	rm -rf $(VENV) $(SAMPLE)

@@ -1,0 +1,16 @@
+# Parameters of every DVC stage. A stage depends on its own section only, so changing one section
+# reruns that stage and what follows it.
+simulate:
+  out_dir: data/sample
+  static:                 # calibration log: motionless, level IMU
+    file: static.mcap
+    duration_s: 1800
+    seed: 2
+    imu_preset: consumer
+  flight:                 # the sample flight: static start, climb, spin, survey, descent
+    file: flight.mcap
+    duration_s: 180
+    seed: 1
+    imu_preset: consumer
+    fps: 20
+    image_format: jpeg

@@ -1,0 +1,185 @@
+"""The ``flightfuse`` command line: parses arguments, calls the library, prints. No maths here."""
+
+from __future__ import annotations
+
+import os
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from pipeline.errors import FlightfuseError
+
+app = typer.Typer(
+    name="flightfuse",
+    help="Offline reprocessing of UAV flight logs: simulate, inspect, calibrate (Allan), optical flow, fuse.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    rich_markup_mode="rich",
+)
+console = Console(stderr=True)
+# Piped output gets a wide, stable layout instead of rich's 80-column default.
+out = Console(width=None if sys.stdout.isatty() else 132)
+
+
+class Kind(str, Enum):
+    static = "static"
+    flight = "flight"
+
+
+class LogFormat(str, Enum):
+    mcap = "mcap"
+    ros1 = "ros1"
+    ros2_sqlite3 = "ros2-sqlite3"
+    ros2_mcap = "ros2-mcap"
+
+
+def _parse_overrides(items: list[str]) -> dict[str, object]:
+    import yaml
+
+    result: dict[str, object] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise FlightfuseError(f"--set expects KEY=VALUE (e.g. gyro.white=1e-4), got {item!r}")
+        result[key.strip()] = yaml.safe_load(value)
+    return result
+
+
+@app.command(epilog="""[b]Examples[/b]
+
+  flightfuse simulate flight data/flight.mcap --duration 180 --seed 1
+
+  flightfuse simulate static data/static.bag --duration 7200 --no-camera --imu-preset tactical
+
+  flightfuse simulate flight data/flight_ros2 --format ros2-mcap --image raw --set gyro.white=3e-4
+""")
+def simulate(
+    kind: Annotated[Kind, typer.Argument(help="static: motionless level IMU (calibration log); flight: a multirotor survey.")],
+    output: Annotated[Path, typer.Argument(help="Log to write: *.mcap, *.bag, or a ROS 2 bag directory.")],
+    duration: Annotated[float, typer.Option(help="Length of the log [s].")] = 180.0,
+    seed: Annotated[int, typer.Option(help="Random seed: same seed, same log.")] = 0,
+    format: Annotated[Optional[LogFormat], typer.Option("--format", help="Container (default: from the file name).")] = None,
+    compression: Annotated[str, typer.Option(help="MCAP: zstd|lz4|none; ROS 1: none|bz2|lz4.")] = "none",
+    imu_preset: Annotated[str, typer.Option(help="IMU error preset: consumer or tactical.")] = "consumer",
+    imu_rate: Annotated[float, typer.Option(help="IMU sample rate [Hz].")] = 200.0,
+    set_: Annotated[list[str], typer.Option("--set", help="Override an error term, e.g. gyro.white=1e-4 or accel.rate_ramp=[0,0,1e-6].")] = [],
+    camera: Annotated[Optional[bool], typer.Option("--camera/--no-camera", help="Record the downward camera (default: flight yes, static no).")] = None,
+    fps: Annotated[float, typer.Option(help="Camera frame rate [Hz].")] = 20.0,
+    image: Annotated[str, typer.Option(help="jpeg (CompressedImage) or raw (mono8 Image).")] = "jpeg",
+    width: Annotated[int, typer.Option(help="Image width [px].")] = 640,
+    height: Annotated[int, typer.Option(help="Image height [px].")] = 480,
+    focal: Annotated[float, typer.Option(help="Focal length [px].")] = 420.0,
+    distortion: Annotated[bool, typer.Option("--distortion/--no-distortion", help="Mild plumb_bob lens distortion.")] = True,
+    time_offset: Annotated[float, typer.Option(help="Kalibr timeshift_cam_imu [s]: t_imu = t_cam + offset.")] = 0.012,
+    misalignment: Annotated[float, typer.Option(help="Camera mount misalignment [deg].")] = 1.5,
+    truth: Annotated[Optional[bool], typer.Option("--truth/--no-truth", help="Record ground-truth poses (default: flight yes, static no).")] = None,
+    altitude: Annotated[float, typer.Option(help="Survey altitude [m].")] = 30.0,
+    speed: Annotated[float, typer.Option(help="Survey speed [m/s].")] = 5.0,
+    drop_rate: Annotated[float, typer.Option(help="Fraction of IMU samples missing from the log.")] = 0.0,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Write a simulated log with known truth (and [i]LOG.truth.json[/i] beside it, e.g. flight.mcap.truth.json)."""
+    import dataclasses
+
+    from pipeline.sim.simulate import SimConfig, simulate as run, truth_path_for
+    from pipeline.sim.trajectory import SurveyPlan
+
+    is_flight = kind is Kind.flight
+    cfg = SimConfig(
+        kind=kind.value, duration_s=duration, seed=seed, imu_rate_hz=imu_rate, imu_preset=imu_preset,
+        imu_overrides=_parse_overrides(set_), imu_drop_rate=drop_rate,
+        camera=is_flight if camera is None else camera, fps=fps, image_format=image, width=width, height=height,
+        focal_px=focal, distortion=SimConfig.distortion if distortion else (0.0,) * 5,
+        time_offset_s=time_offset, misalignment_deg=misalignment,
+        truth=is_flight if truth is None else truth,
+        plan=dataclasses.replace(SurveyPlan(), altitude_m=altitude, speed_m_s=speed),
+    )
+    with _progress(quiet, f"simulating {kind.value} -> {output}") as advance:
+        truth_doc = run(cfg, output, format.value if format else None, compression, progress=advance)
+    counts = ", ".join(f"{k} {v}" for k, v in truth_doc["message_counts"].items())
+    out.print(f"wrote {output} ({truth_doc['format']}, {duration:g} s: {counts})")
+    out.print(f"truth {truth_path_for(output)}")
+
+
+@app.command(epilog="""[b]Examples[/b]
+
+  flightfuse inspect data/flight.mcap
+
+  flightfuse inspect data/flight_ros2/
+""")
+def inspect(log: Annotated[Path, typer.Argument(help="An MCAP file, a ROS 1 bag, or a ROS 2 bag directory.")]) -> None:
+    """Summarise a log like [i]rosbag info[/i]: topics, types, counts, rates and time span."""
+    from pipeline.formats.summary import summarize
+
+    s = summarize(log)
+    out.print(f"[b]path[/b]      {s.path}")
+    out.print(f"[b]format[/b]    {s.format}")
+    out.print(f"[b]duration[/b]  {s.duration_s:.3f} s")
+    out.print(f"[b]start[/b]     {s.start_ns} ns")
+    out.print(f"[b]end[/b]       {s.end_ns} ns")
+    table = Table(show_header=True, header_style="bold")
+    for col in ("topic", "type", "messages", "rate [Hz]"):
+        table.add_column(col, justify="right" if col in ("messages", "rate [Hz]") else "left")
+    for t in s.topics:
+        table.add_row(t.topic, t.msgtype, str(t.count), f"{s.rate_hz(t):.2f}")
+    out.print(table)
+
+
+class _progress:
+    """A rich progress bar for one long step, or nothing with --quiet."""
+
+    def __init__(self, quiet: bool, label: str) -> None:
+        self.quiet = quiet
+        self.label = label
+
+    def __enter__(self):
+        if self.quiet:
+            return lambda fraction: None
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self._p = Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+                           TimeElapsedColumn(), console=console, transient=True)
+        self._p.start()
+        task = self._p.add_task(self.label, total=1.0)
+        return lambda fraction: self._p.update(task, completed=fraction)
+
+    def __exit__(self, *exc) -> None:
+        if not self.quiet:
+            self._p.stop()
+
+
+def main() -> None:
+    """Console entry point: user errors become one line on stderr and a non-zero exit code."""
+    try:
+        app(standalone_mode=False)
+    except FlightfuseError as exc:
+        console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        console.print("[red]interrupted[/red]")
+        sys.exit(130)
+    except (typer.Exit, SystemExit) as exc:
+        code = getattr(exc, "exit_code", getattr(exc, "code", 0))
+        sys.exit(code)
+    except Exception as exc:  # the promise is one clear line, never a traceback (FLIGHTFUSE_DEBUG=1 shows it)
+        if os.environ.get("FLIGHTFUSE_DEBUG"):
+            raise
+        import click
+
+        if isinstance(exc, click.exceptions.ClickException):
+            exc.show()
+            sys.exit(exc.exit_code)
+        if isinstance(exc, click.exceptions.Abort):
+            sys.exit(1)
+        console.print(f"[red]error:[/red] {type(exc).__name__}: {exc}", highlight=False, soft_wrap=True)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Flight-log simulator with known truth: trajectories, IMU error model, camera rendering, log writers."""

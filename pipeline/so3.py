@@ -1,0 +1,136 @@
+"""Rotations: quaternions (w, x, y, z), rotation vectors and matrices, vectorised over a leading axis.
+
+A quaternion ``q`` rotates body -> world: ``v_world = q * v_body * conj(q)``; the matching matrix
+``R = quat_to_matrix(q)`` has the body axes as its columns expressed in the world frame.
+Conversions to and from matrices and rotation vectors go through scipy's ``Rotation``
+(a well-kept implementation, scalar-first order); products and the gyro integrator are written
+here because they must also run inside numba loops.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+def quat_normalize(q: np.ndarray) -> np.ndarray:
+    """Unit quaternions with a non-negative scalar part (a canonical sign)."""
+    q = np.asarray(q, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., :1] < 0.0, -q, q)
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product ``a * b`` (apply ``b`` first, then ``a``)."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
+def quat_conjugate(q: np.ndarray) -> np.ndarray:
+    """Inverse of a unit quaternion."""
+    q = np.asarray(q, dtype=np.float64)
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def quat_from_matrix(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) to quaternions (..., 4), w >= 0."""
+    R = np.asarray(R, dtype=np.float64)
+    q = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat(scalar_first=True)
+    return quat_normalize(q.reshape(R.shape[:-2] + (4,)))
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Quaternions (..., 4) to rotation matrices (..., 3, 3)."""
+    q = np.asarray(q, dtype=np.float64)
+    R = Rotation.from_quat(q.reshape(-1, 4), scalar_first=True).as_matrix()
+    return R.reshape(q.shape[:-1] + (3, 3))
+
+
+def quat_from_rotvec(v: np.ndarray) -> np.ndarray:
+    """Exponential map: rotation vectors (..., 3) [rad] to quaternions (..., 4)."""
+    v = np.asarray(v, dtype=np.float64)
+    q = Rotation.from_rotvec(v.reshape(-1, 3)).as_quat(scalar_first=True)
+    return q.reshape(v.shape[:-1] + (4,))
+
+
+def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
+    """Logarithm map: quaternions (..., 4) to rotation vectors (..., 3) [rad], angle in [0, pi]."""
+    q = np.asarray(q, dtype=np.float64)
+    v = Rotation.from_quat(q.reshape(-1, 4), scalar_first=True).as_rotvec()
+    return v.reshape(q.shape[:-1] + (3,))
+
+
+def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) to rotation vectors (..., 3)."""
+    R = np.asarray(R, dtype=np.float64)
+    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(R.shape[:-2] + (3,))
+
+
+def quat_angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angle [rad] of the rotation taking ``a`` to ``b`` (sign-insensitive)."""
+    dot = np.abs(np.sum(quat_normalize(a) * quat_normalize(b), axis=-1))
+    return 2.0 * np.arccos(np.clip(dot, -1.0, 1.0))
+
+
+def quat_to_euler_zyx(q: np.ndarray) -> np.ndarray:
+    """Roll, pitch, yaw [rad] (intrinsic z-y'-x'': yaw about world up, then pitch, then roll)."""
+    q = np.asarray(q, dtype=np.float64)
+    eul = Rotation.from_quat(q.reshape(-1, 4), scalar_first=True).as_euler("ZYX")
+    return eul[:, ::-1].reshape(q.shape[:-1] + (3,))
+
+
+@numba.njit(cache=True)
+def _integrate_coning(q0, omega, dt):
+    n = omega.shape[0]
+    out = np.empty((n, 4))
+    w, x, y, z = q0[0], q0[1], q0[2], q0[3]
+    out[0, 0], out[0, 1], out[0, 2], out[0, 3] = w, x, y, z
+    for k in range(n - 1):
+        h = dt[k]
+        a0, a1, a2 = omega[k, 0], omega[k, 1], omega[k, 2]
+        b0, b1, b2 = omega[k + 1, 0], omega[k + 1, 1], omega[k + 1, 2]
+        # Two-sample rotation vector: trapezoidal increment plus the coning correction
+        # (1/12) (w_k x w_k+1) h^2, accurate to third order in h.
+        p0 = 0.5 * (a0 + b0) * h + (a1 * b2 - a2 * b1) * h * h / 12.0
+        p1 = 0.5 * (a1 + b1) * h + (a2 * b0 - a0 * b2) * h * h / 12.0
+        p2 = 0.5 * (a2 + b2) * h + (a0 * b1 - a1 * b0) * h * h / 12.0
+        ang = np.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
+        if ang > 1e-12:
+            s = np.sin(0.5 * ang) / ang
+            c = np.cos(0.5 * ang)
+        else:
+            s = 0.5 - ang * ang / 48.0
+            c = 1.0 - ang * ang / 8.0
+        dw, dx, dy, dz = c, p0 * s, p1 * s, p2 * s
+        nw = w * dw - x * dx - y * dy - z * dz
+        nx = w * dx + x * dw + y * dz - z * dy
+        ny = w * dy - x * dz + y * dw + z * dx
+        nz = w * dz + x * dy - y * dx + z * dw
+        norm = np.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+        w, x, y, z = nw / norm, nx / norm, ny / norm, nz / norm
+        out[k + 1, 0], out[k + 1, 1], out[k + 1, 2], out[k + 1, 3] = w, x, y, z
+    return out
+
+
+def integrate_gyro(q0: np.ndarray, t_ns: np.ndarray, gyro: np.ndarray) -> np.ndarray:
+    """Attitude from body rates by the two-sample (trapezoid + coning) algorithm.
+
+    ``gyro`` (n, 3) [rad/s] are instantaneous body rates at ``t_ns``; the intervals may be irregular.
+    Returns (n, 4) quaternions body -> world, starting at ``q0``.
+    """
+    t_ns = np.asarray(t_ns, dtype=np.int64)
+    dt = np.diff(t_ns).astype(np.float64) * 1e-9
+    dt = np.append(dt, 0.0)
+    return _integrate_coning(np.asarray(q0, dtype=np.float64), np.ascontiguousarray(gyro, dtype=np.float64), dt)

@@ -1,0 +1,127 @@
+"""Column names, units and atomic writers for every file the pipeline produces.
+
+Units live in Parquet field metadata (key ``unit``) so that a table read with pandas, polars,
+duckdb or pyarrow still says what its numbers mean. Every writer goes through a temporary file in
+the destination folder and an atomic rename: an interrupted run never leaves a half-written output.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+UNIT_KEY = b"unit"
+FRAME_KEY = b"frame"
+
+#: Units of the normalised IMU table (``imu.parquet``).
+IMU_UNITS: dict[str, str] = {
+    "t_ns": "ns",
+    "gyro_x": "rad/s",
+    "gyro_y": "rad/s",
+    "gyro_z": "rad/s",
+    "accel_x": "m/s^2",
+    "accel_y": "m/s^2",
+    "accel_z": "m/s^2",
+}
+
+#: Units of a ground-truth pose table (``truth.parquet``).
+TRUTH_UNITS: dict[str, str] = {
+    "t_ns": "ns",
+    "qw": "1",
+    "qx": "1",
+    "qy": "1",
+    "qz": "1",
+    "px": "m",
+    "py": "m",
+    "pz": "m",
+}
+
+
+def with_units(schema: pa.Schema, units: Mapping[str, str], frames: Mapping[str, str] | None = None) -> pa.Schema:
+    """Return ``schema`` with a ``unit`` (and optional ``frame``) entry in each named field's metadata."""
+    fields = []
+    for field in schema:
+        meta = dict(field.metadata or {})
+        if field.name in units:
+            meta[UNIT_KEY] = units[field.name].encode()
+        if frames and field.name in frames:
+            meta[FRAME_KEY] = frames[field.name].encode()
+        fields.append(field.with_metadata(meta) if meta else field)
+    return pa.schema(fields, metadata=schema.metadata)
+
+
+def field_units(schema: pa.Schema) -> dict[str, str]:
+    """The ``unit`` metadata of every field that has one."""
+    return {f.name: f.metadata[UNIT_KEY].decode() for f in schema if f.metadata and UNIT_KEY in f.metadata}
+
+
+@contextlib.contextmanager
+def atomic_path(dest: str | os.PathLike[str], suffix: str = "") -> Iterator[Path]:
+    """Yield a temporary path beside ``dest``; rename it onto ``dest`` only if the block succeeds.
+
+    The temporary lives in the destination folder so the final ``os.replace`` is atomic on POSIX.
+    Works for files and for directories (a ROS 2 bag is a directory).
+    """
+    dest = Path(dest)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=suffix + ".part", dir=dest.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    tmp.unlink()  # callers create it (file or directory) themselves
+    try:
+        yield tmp
+        if dest.is_dir() and not dest.is_symlink():
+            _rmtree(dest)
+        os.replace(tmp, dest)
+    except BaseException:
+        if tmp.is_dir():
+            _rmtree(tmp)
+        elif tmp.exists():
+            tmp.unlink()
+        raise
+
+
+def _rmtree(path: Path) -> None:
+    import shutil
+
+    shutil.rmtree(path)
+
+
+def write_table(table: pa.Table, dest: str | os.PathLike[str], units: Mapping[str, str] | None = None,
+                metadata: Mapping[str, Any] | None = None) -> None:
+    """Write ``table`` to Parquet atomically, with field units and JSON table metadata."""
+    schema = table.schema
+    if units:
+        schema = with_units(schema, units)
+    if metadata:
+        meta = dict(schema.metadata or {})
+        meta[b"flightfuse"] = json.dumps(metadata, sort_keys=True).encode()
+        schema = schema.with_metadata(meta)
+    table = table.cast(schema)
+    with atomic_path(dest) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
+
+
+def write_json(obj: Any, dest: str | os.PathLike[str]) -> None:
+    """Write ``obj`` as indented JSON, atomically."""
+    with atomic_path(dest) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def write_yaml(obj: Any, dest: str | os.PathLike[str], header: str = "") -> None:
+    """Write ``obj`` as block-style YAML, atomically, with an optional comment header."""
+    import yaml
+
+    text = yaml.safe_dump(obj, sort_keys=False, default_flow_style=None)
+    if header:
+        text = "".join(f"# {line}\n" if line else "#\n" for line in header.splitlines()) + text
+    with atomic_path(dest) as tmp:
+        tmp.write_text(text)

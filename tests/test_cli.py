@@ -1,0 +1,54 @@
+"""End-to-end: the installed ``flightfuse`` command, as a user runs it."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+
+def flightfuse(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    exe = shutil.which("flightfuse") or str(Path(sys.executable).with_name("flightfuse"))
+    return subprocess.run([exe, *args], capture_output=True, text=True, cwd=cwd, timeout=600)
+
+
+def test_help_lists_commands_with_examples():
+    res = flightfuse("--help")
+    assert res.returncode == 0
+    assert "simulate" in res.stdout and "inspect" in res.stdout
+    for cmd in ("simulate", "inspect"):
+        sub = flightfuse(cmd, "--help")
+        assert sub.returncode == 0 and "Examples" in sub.stdout
+
+
+def test_simulate_then_inspect(tmp_path):
+    log = tmp_path / "static.mcap"
+    res = flightfuse("simulate", "static", str(log), "--duration", "20", "--seed", "3", "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert log.exists() and (tmp_path / "static.mcap.truth.json").exists()
+    info = flightfuse("inspect", str(log))
+    assert info.returncode == 0, info.stderr
+    assert "/imu/data" in info.stdout and "4000" in info.stdout and "200.00" in info.stdout
+
+
+@pytest.mark.parametrize("content", [b"", b"hello world, not a log", b"#ROSBAG V2.0\n\x00\x00"])
+def test_bad_input_is_one_clear_line(tmp_path, content):
+    bad = tmp_path / "bad.bag"
+    bad.write_bytes(content)
+    res = flightfuse("inspect", str(bad))
+    assert res.returncode != 0
+    assert "Traceback" not in res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:") and "bad.bag" in lines[0]
+
+
+def test_bad_parameters_do_not_leave_partial_output(tmp_path):
+    out = tmp_path / "f.mcap"
+    res = flightfuse("simulate", "flight", str(out), "--duration", "20")
+    assert res.returncode == 2 and "too short" in res.stderr and "Traceback" not in res.stderr
+    res = flightfuse("simulate", "static", str(out), "--duration", "5", "--set", "gyro.nonsense=1")
+    assert res.returncode == 2 and "unknown IMU error term" in res.stderr
+    assert list(tmp_path.iterdir()) == []
