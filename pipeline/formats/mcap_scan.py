@@ -1,0 +1,274 @@
+"""MCAP reader that streams, recovers damaged files, and hands out messages in bulk.
+
+Written here rather than taken from the ``mcap`` library because (1) ``make_reader`` needs the footer
+and fails on a file cut by power loss, and its ``NonSeekingReader`` drops a partly written chunk;
+here a truncated chunk is decompressed as far as its bytes go and every complete message in it is
+kept; a chunk with a bad CRC or that fails to decompress is skipped with a warning; (2) a numba walk
+over each decompressed chunk finds all message records at once, so no Python object is made per
+message. Tests compare counts and payloads with the ``mcap`` library's reader on intact files.
+
+Format reference: https://mcap.dev/spec (records: opcode u8, length u64, content; little endian).
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from collections.abc import Iterator
+from pathlib import Path
+
+import numba
+import numpy as np
+
+from pipeline.errors import LogFormatError
+from pipeline.formats.records import Connection, RawBatch, ReadReport, normalize_msgtype
+
+MAGIC = b"\x89MCAP0\r\n"
+OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
+OP_STATISTICS, OP_DATA_END = 0x0B, 0x0F
+
+
+@numba.njit(cache=True)
+def _walk_records(buf, limit):
+    """Offsets of the complete records in ``buf[:limit]``: opcode, content start, content length."""
+    n_max = limit // 9 + 1
+    ops = np.empty(n_max, np.uint8)
+    starts = np.empty(n_max, np.int64)
+    lens = np.empty(n_max, np.int64)
+    pos = 0
+    n = 0
+    while pos + 9 <= limit:
+        ln = np.int64(0)
+        for b in range(8):
+            ln |= np.int64(buf[pos + 1 + b]) << (8 * b)
+        if ln < 0 or pos + 9 + ln > limit:
+            break
+        ops[n] = buf[pos]
+        starts[n] = pos + 9
+        lens[n] = ln
+        n += 1
+        pos += 9 + ln
+    return ops[:n], starts[:n], lens[:n], pos
+
+
+def _u16(b, o):
+    return struct.unpack_from("<H", b, o)[0]
+
+
+def _string(b: memoryview, o: int) -> tuple[str, int]:
+    n = struct.unpack_from("<I", b, o)[0]
+    return bytes(b[o + 4: o + 4 + n]).decode("utf-8", "replace"), o + 4 + n
+
+
+def _parse_schema(b: memoryview) -> tuple[int, str, str, bytes]:
+    sid = _u16(b, 0)
+    name, o = _string(b, 2)
+    enc, o = _string(b, o)
+    n = struct.unpack_from("<I", b, o)[0]
+    return sid, name, enc, bytes(b[o + 4: o + 4 + n])
+
+
+def _parse_channel(b: memoryview) -> tuple[int, int, str, str, dict[str, str]]:
+    cid = _u16(b, 0)
+    sid = _u16(b, 2)
+    topic, o = _string(b, 4)
+    enc, o = _string(b, o)
+    meta_len = struct.unpack_from("<I", b, o)[0]
+    o += 4
+    end = o + meta_len
+    meta = {}
+    while o < end:
+        k, o = _string(b, o)
+        v, o = _string(b, o)
+        meta[k] = v
+    return cid, sid, topic, enc, meta
+
+
+def _decompress(kind: str, data: bytes, partial: bool) -> bytes:
+    if kind == "":
+        return data
+    if kind == "zstd":
+        import zstandard
+
+        if partial:
+            return zstandard.ZstdDecompressor().decompressobj().decompress(data)
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=1 << 31)
+    if kind == "lz4":
+        import lz4.frame
+
+        if partial:
+            return lz4.frame.LZ4FrameDecompressor().decompress(data)
+        return lz4.frame.decompress(data)
+    raise LogFormatError(f"unsupported MCAP chunk compression {kind!r}")
+
+
+class McapScanner:
+    """One front-to-back pass over an MCAP file (see the module docstring)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.report = ReadReport(str(self.path), "mcap", size_bytes=self.path.stat().st_size)
+        self.connections: dict[int, Connection] = {}
+        self._schemas: dict[int, tuple[str, str, bytes]] = {}
+        self._channel_meta: dict[int, tuple[int, str, str, dict]] = {}
+
+    # -- records -------------------------------------------------------------------------------
+    def _on_schema(self, content: memoryview) -> None:
+        sid, name, enc, data = _parse_schema(content)
+        self._schemas[sid] = (name, enc, data)
+
+    def _on_channel(self, content: memoryview) -> None:
+        cid, sid, topic, enc, meta = _parse_channel(content)
+        if cid in self.connections:
+            return
+        name, _, data = self._schemas.get(sid, ("", "", b""))
+        encoding = {"cdr": "cdr", "ros1": "ros1"}.get(enc, enc)
+        latched = "durability: 1" in meta.get("offered_qos_profiles", "") or meta.get("latching") == "1"
+        self.connections[cid] = Connection(cid, topic, normalize_msgtype(name), encoding,
+                                           data.decode("utf-8", "replace"), latched)
+
+    def _on_statistics(self, content: memoryview) -> None:
+        o = 8 + 2 + 4 + 4 + 4 + 4 + 8 + 8
+        n = struct.unpack_from("<I", content, o)[0]
+        o += 4
+        counts: dict[int, int] = {}
+        for _ in range(n // 10):
+            cid, cnt = struct.unpack_from("<HQ", content, o)
+            counts[cid] = cnt
+            o += 10
+        self._stat_counts = counts
+
+    def _batch_from_buffer(self, buf: np.ndarray, limit: int) -> tuple[RawBatch | None, int]:
+        """Messages among the complete records of ``buf``; handles schema/channel records inline."""
+        ops, starts, lens, end = _walk_records(buf, limit)
+        other = np.nonzero(ops != OP_MESSAGE)[0]
+        mv = memoryview(buf)
+        for i in other:
+            op = ops[i]
+            content = mv[starts[i]: starts[i] + lens[i]]
+            if op == OP_SCHEMA:
+                self._on_schema(content)
+            elif op == OP_CHANNEL:
+                self._on_channel(content)
+        msg = ops == OP_MESSAGE
+        if not msg.any():
+            return None, end
+        s = starts[msg]
+        ln = lens[msg]
+        conn = buf[s].astype(np.int64) | (buf[s + 1].astype(np.int64) << 8)
+        lt = np.zeros(s.shape[0], dtype=np.int64)
+        for b in range(8):
+            lt |= buf[s + 6 + b].astype(np.int64) << (8 * b)
+        return RawBatch(conn, lt, s + 22, ln - 22, buf), end
+
+    def batches(self) -> Iterator[RawBatch]:
+        """Yield message batches in file order; fills ``self.report`` as it goes."""
+        rep = self.report
+        self._stat_counts: dict[int, int] | None = None
+        with open(self.path, "rb") as f:
+            if f.read(8) != MAGIC:
+                raise LogFormatError(f"{self.path}: not an MCAP file (bad magic)")
+            pos = 8
+            pending = bytearray()  # consecutive top-level records of an unchunked file
+            in_data = True
+            saw_footer = False
+            while True:
+                head = f.read(9)
+                if len(head) < 9:
+                    break
+                op = head[0]
+                ln = struct.unpack_from("<Q", head, 1)[0]
+                if op == OP_FOOTER:
+                    saw_footer = True
+                    rep.complete_bytes = rep.size_bytes
+                    break
+                if pos + 9 + ln > rep.size_bytes:
+                    if op == OP_CHUNK and in_data:
+                        batch = self._partial_chunk(f.read())
+                        if batch is not None:
+                            yield batch
+                    break
+                if op == OP_CHUNK:
+                    content = f.read(ln)
+                    if pending:
+                        yield from self._flush_pending(pending)
+                    batch = self._chunk(content)
+                    if batch is not None:
+                        yield batch
+                elif op in (OP_MESSAGE, OP_SCHEMA, OP_CHANNEL):
+                    content = f.read(ln)
+                    if op == OP_MESSAGE and in_data:
+                        pending += head + content
+                        if len(pending) > (8 << 20):
+                            yield from self._flush_pending(pending)
+                    elif op == OP_SCHEMA:
+                        self._on_schema(memoryview(content))
+                    elif op == OP_CHANNEL:
+                        self._on_channel(memoryview(content))
+                elif op == OP_STATISTICS:
+                    self._on_statistics(memoryview(f.read(ln)))
+                else:
+                    if op == OP_DATA_END:
+                        in_data = False
+                    f.seek(ln, 1)
+                pos += 9 + ln
+                rep.complete_bytes = pos
+            if pending:
+                yield from self._flush_pending(pending)
+            rep.truncated = not saw_footer
+        if self._stat_counts is not None:
+            declared: dict[str, int] = {}
+            for cid, cnt in self._stat_counts.items():
+                conn = self.connections.get(cid)
+                if conn is not None:
+                    declared[conn.topic] = declared.get(conn.topic, 0) + cnt
+            rep.declared_counts = declared
+        else:
+            rep.indexed = False
+
+    def _flush_pending(self, pending: bytearray) -> Iterator[RawBatch]:
+        buf = np.frombuffer(bytes(pending), dtype=np.uint8)
+        pending.clear()
+        batch, _ = self._batch_from_buffer(buf, buf.shape[0])
+        if batch is not None:
+            yield batch
+
+    def _chunk(self, content: bytes) -> RawBatch | None:
+        mv = memoryview(content)
+        start, end, usize, crc = struct.unpack_from("<QQQI", mv, 0)
+        comp, o = _string(mv, 28)
+        rlen = struct.unpack_from("<Q", mv, o)[0]
+        data = bytes(mv[o + 8: o + 8 + rlen])
+        try:
+            raw = _decompress(comp, data, partial=False)
+            if crc and zlib.crc32(raw) != crc:
+                raise ValueError("CRC mismatch")
+            if len(raw) != usize:
+                raise ValueError(f"size {len(raw)} != {usize}")
+        except LogFormatError:
+            raise
+        except Exception as exc:
+            self.report.corrupt_chunks += 1
+            self.report.warn(f"skipped a corrupt chunk ({comp or 'uncompressed'}, {exc}) covering "
+                             f"{(end - start) * 1e-9:.3f} s of messages")
+            return None
+        buf = np.frombuffer(raw, dtype=np.uint8)
+        batch, _ = self._batch_from_buffer(buf, buf.shape[0])
+        return batch
+
+    def _partial_chunk(self, content: bytes) -> RawBatch | None:
+        """Decode what a chunk cut short by the end of the file still holds."""
+        if len(content) < 40:
+            return None
+        mv = memoryview(content)
+        comp, o = _string(mv, 28)
+        data = bytes(mv[o + 8:])
+        try:
+            raw = _decompress(comp, data, partial=True)
+        except Exception:
+            return None
+        buf = np.frombuffer(raw, dtype=np.uint8)
+        batch, _ = self._batch_from_buffer(buf, buf.shape[0])
+        if batch is not None:
+            self.report.recovered_from_partial_chunk += len(batch)
+        return batch

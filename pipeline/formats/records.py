@@ -1,0 +1,81 @@
+"""What every log reader yields: connections, batches of raw messages, and a report of the read.
+
+A reader walks the file once, front to back, and yields :class:`RawBatch` objects: the payloads of
+many messages as slices of one buffer (a decompressed chunk, typically), so that consumers can decode
+fixed-layout messages in bulk with numpy instead of one Python object per message.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+def normalize_msgtype(name: str) -> str:
+    """``sensor_msgs/Imu`` (ROS 1, Dashing-era ROS 2) -> ``sensor_msgs/msg/Imu``."""
+    parts = name.strip().split("/")
+    if len(parts) == 2:
+        return f"{parts[0]}/msg/{parts[1]}"
+    return name.strip()
+
+
+@dataclass(frozen=True)
+class Connection:
+    """A topic as the file declares it."""
+
+    id: int
+    topic: str
+    msgtype: str  # normalised, with /msg/
+    encoding: str  # "cdr" or "ros1"
+    msgdef: str = ""
+    latched: bool = False
+
+
+@dataclass
+class RawBatch:
+    """Messages as slices of ``buffer``: message i is ``buffer[start[i]:start[i] + length[i]]``."""
+
+    conn: np.ndarray  # int, connection id per message
+    log_time: np.ndarray  # int64 ns
+    start: np.ndarray  # int64 offsets into buffer
+    length: np.ndarray  # int64
+    buffer: np.ndarray  # uint8
+
+    def __len__(self) -> int:
+        return int(self.conn.shape[0])
+
+    def payload(self, i: int) -> memoryview:
+        s = int(self.start[i])
+        return memoryview(self.buffer)[s: s + int(self.length[i])]
+
+    def select(self, mask: np.ndarray) -> "RawBatch":
+        return RawBatch(self.conn[mask], self.log_time[mask], self.start[mask], self.length[mask], self.buffer)
+
+    def rows(self, size: int) -> np.ndarray:
+        """All payloads as an (n, size) uint8 matrix; every message must be ``size`` bytes long."""
+        idx = self.start[:, None] + np.arange(size)[None, :]
+        return self.buffer[idx]
+
+
+@dataclass
+class ReadReport:
+    """What a read found wrong or missing, in words and in numbers."""
+
+    path: str
+    format: str
+    size_bytes: int = 0
+    complete_bytes: int = 0  # bytes up to the end of the last complete record
+    truncated: bool = False
+    indexed: bool = True
+    corrupt_chunks: int = 0
+    recovered_from_partial_chunk: int = 0
+    declared_counts: dict[str, int] | None = None  # topic -> count the file says it holds
+    warnings: list[str] = field(default_factory=list)
+
+    def warn(self, text: str) -> None:
+        self.warnings.append(text)
+
+    @property
+    def lost_bytes(self) -> int:
+        return max(self.size_bytes - self.complete_bytes, 0) if self.truncated else 0
