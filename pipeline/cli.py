@@ -112,23 +112,70 @@ def simulate(
   flightfuse inspect data/flight.mcap
 
   flightfuse inspect data/flight_ros2/
+
+  flightfuse inspect damaged.bag      # a truncated or unindexed bag: what could still be read
 """)
-def inspect(log: Annotated[Path, typer.Argument(help="An MCAP file, a ROS 1 bag, or a ROS 2 bag directory.")]) -> None:
-    """Summarise a log like [i]rosbag info[/i]: topics, types, counts, rates and time span."""
+def inspect(log: Annotated[Path, typer.Argument(help="An MCAP file, a ROS 1 bag, a ROS 2 bag directory or a .db3 file.")]) -> None:
+    """Summarise a log like [i]rosbag info[/i]: topics, types, counts, rates, gaps and time span."""
     from pipeline.formats.summary import summarize
 
     s = summarize(log)
     out.print(f"[b]path[/b]      {s.path}")
-    out.print(f"[b]format[/b]    {s.format}")
+    out.print(f"[b]format[/b]    {s.format}{'  [red](truncated)[/red]' if s.truncated else ''}"
+              f"{'' if s.indexed else '  (no index / summary)'}")
+    out.print(f"[b]size[/b]      {s.size_bytes / 1e6:.1f} MB")
     out.print(f"[b]duration[/b]  {s.duration_s:.3f} s")
     out.print(f"[b]start[/b]     {s.start_ns} ns")
     out.print(f"[b]end[/b]       {s.end_ns} ns")
     table = Table(show_header=True, header_style="bold")
-    for col in ("topic", "type", "messages", "rate [Hz]"):
-        table.add_column(col, justify="right" if col in ("messages", "rate [Hz]") else "left")
+    for col in ("topic", "type", "messages", "declared", "rate [Hz]", "gaps", "largest gap [s]"):
+        table.add_column(col, justify="left" if col in ("topic", "type") else "right")
     for t in s.topics:
-        table.add_row(t.topic, t.msgtype, str(t.count), f"{s.rate_hz(t):.2f}")
+        table.add_row(t.topic, t.msgtype, str(t.count), "-" if t.declared is None else str(t.declared),
+                      f"{t.rate_hz:.2f}", str(t.gaps), f"{t.largest_gap_s:.3f}")
     out.print(table)
+    for w in s.warnings:
+        console.print(f"[yellow]warning:[/yellow] {w}", highlight=False, soft_wrap=True)
+    if s.truncated:
+        console.print("[yellow]warning:[/yellow] the log is truncated; counts are what the complete part holds",
+                      highlight=False)
+
+
+@app.command(epilog="""[b]Examples[/b]
+
+  flightfuse ingest data/flight.mcap -o out/flight
+
+  flightfuse ingest recording.bag -o out/rec --imu-topic /mavros/imu/data_raw --camera-topic /cam/image_raw
+
+  flightfuse ingest bag_dir/ -o out/b --camchain camchain-imucam.yaml
+""")
+def ingest(
+    log: Annotated[Path, typer.Argument(help="An MCAP file, a ROS 1 bag, a ROS 2 bag directory or a .db3 file.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="The per-flight folder to write.")],
+    imu_topic: Annotated[Optional[str], typer.Option(help="IMU topic (default: found by type sensor_msgs/Imu).")] = None,
+    camera_topic: Annotated[Optional[str], typer.Option(help="Image or CompressedImage topic (default: by type).")] = None,
+    truth_topic: Annotated[Optional[str], typer.Option(help="Ground truth: PoseStamped, PoseWithCovarianceStamped, TransformStamped, TFMessage or Odometry.")] = None,
+    camchain: Annotated[Optional[Path], typer.Option(help="Kalibr camchain.yaml: intrinsics, T_cam_imu, timeshift_cam_imu.")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar, no warnings.")] = False,
+) -> None:
+    """Normalise a log into imu.parquet, frames.parquet, camera.yaml, truth.parquet and meta.json."""
+    from pipeline.formats.ingest import ingest as run
+
+    warnings: list[str] = []
+    with _progress(quiet, f"ingesting {log}") as advance:
+        meta = run(log, output, imu_topic, camera_topic, truth_topic, camchain, progress=advance, warn=warnings.append)
+    if not quiet:
+        for w in warnings:
+            console.print(f"[yellow]warning:[/yellow] {w}", highlight=False, soft_wrap=True)
+    imu = meta["imu"]
+    out.print(f"imu      {imu['count']} samples at {imu.get('rate_hz', 0):.1f} Hz from {imu['topic']} ({imu['clock']} clock)"
+              f", {imu.get('gaps', 0)} gaps, {imu['duplicates']} duplicates, {imu['out_of_order']} out of order")
+    if meta["camera"]:
+        cam = meta["camera"]
+        out.print(f"frames   {cam['frames']} at {cam['rate_hz']:.1f} Hz from {cam['topic']} ({cam['clock']} clock)")
+    if meta["truth"]:
+        out.print(f"truth    {meta['truth']['count']} poses from {meta['truth']['topic']}")
+    out.print(f"wrote    {output}/")
 
 
 class _progress:

@@ -52,3 +52,25 @@ def test_bad_parameters_do_not_leave_partial_output(tmp_path):
     res = flightfuse("simulate", "static", str(out), "--duration", "5", "--set", "gyro.nonsense=1")
     assert res.returncode == 2 and "unknown IMU error term" in res.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+def test_ingest_and_inspect_a_truncated_log(tmp_path):
+    log = tmp_path / "s.bag"
+    assert flightfuse("simulate", "static", str(log), "--duration", "60", "--quiet").returncode == 0
+    data = log.read_bytes()
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(data[: len(data) // 2])
+    res = flightfuse("ingest", str(cut), "-o", str(tmp_path / "out"))
+    assert res.returncode == 0, res.stderr
+    assert "warning:" in res.stderr and "truncated" in res.stderr and "Traceback" not in res.stderr
+    assert (tmp_path / "out" / "imu.parquet").exists() and (tmp_path / "out" / "meta.json").exists()
+    info = flightfuse("inspect", str(cut))
+    assert info.returncode == 0 and "truncated" in info.stdout + info.stderr
+
+
+def test_ingest_refuses_a_non_log_without_output(tmp_path):
+    bad = tmp_path / "x.mcap"
+    bad.write_bytes(b"\x00" * 100)
+    res = flightfuse("ingest", str(bad), "-o", str(tmp_path / "out"))
+    assert res.returncode == 2 and res.stderr.count("\n") == 1 and "not a ROS log" in res.stderr
+    assert not (tmp_path / "out").exists()

@@ -111,6 +111,7 @@ class _FrameSink:
         self.rows: list = []
         self.pending: list = []  # (stamp, log, row) until the clock is chosen
         self.clock: str | None = None
+        self.clock_sample: tuple[np.ndarray, np.ndarray] | None = None
         self.offset = 0
         self.last_t: int | None = None
         self.count = 0
@@ -233,7 +234,7 @@ def _ingest_into(scanner, log: Path, tmp: Path, imu_topic, camera_topic, truth_t
     choice: TopicChoice | None = None
     size_total = max(scanner.report.size_bytes, 1)
     seen_bytes = 0
-    clocks: dict | None = None
+    camera_clock: tuple | None = None
     n_known = -1
     declared0 = dict(scanner.report.declared_counts or {})
 
@@ -285,10 +286,15 @@ def _ingest_into(scanner, log: Path, tmp: Path, imu_topic, camera_topic, truth_t
                         tf_msgs.append(deserialize(conn, sel.payload(i)))
                     except Exception:
                         undecodable[conn.topic] = undecodable.get(conn.topic, 0) + 1
-        if clocks is None and choice is not None:
-            n_imu = sum(len(s) for s in imu.stamps)
-            if n_imu >= 2000 and (choice.camera is None or len(frames.pending) >= 20):
-                clocks = _decide_clocks(imu, frames, truth)
+        if camera_clock is None and choice.camera is not None and frames.pending:
+            # Frames stream to disk, so their clock is chosen early, from the first frames and what
+            # the other topics show by then (held frames are capped to bound memory).
+            n_imu = sum(len(x) for x in imu.stamps)
+            n_truth = sum(len(x) for x in truth.stamps)
+            if len(frames.pending) >= 200 or (len(frames.pending) >= 20 and n_imu >= 2000
+                                              and (choice.truth is None or n_truth >= 20)):
+                camera_clock = _decide_clocks(imu, frames, truth)["camera"]
+                frames.set_clock(camera_clock[0], camera_clock[1])
         seen_bytes += int(batch.buffer.shape[0])
         if progress:
             progress(min(seen_bytes / size_total, 0.99))
@@ -299,8 +305,14 @@ def _ingest_into(scanner, log: Path, tmp: Path, imu_topic, camera_topic, truth_t
         if not scanner.connections and rep.truncated:
             raise LogFormatError(f"{log}: truncated before any message could be read")
         raise LogFormatError(f"{log}: the log has no sensor_msgs/Imu topic; found: {found}")
-    if clocks is None:
-        clocks = _decide_clocks(imu, frames, truth)
+    clocks = _decide_clocks(imu, frames, truth)
+    if camera_clock is not None:
+        if clocks["camera"][0] != camera_clock[0]:
+            rep.warn(f"the camera clock was chosen from the first frames ({camera_clock[0]}); the whole log "
+                     f"suggests {clocks['camera'][0]}: {clocks['camera'][2]}")
+        clocks["camera"] = camera_clock
+    elif frames.pending:
+        frames.set_clock(clocks["camera"][0], clocks["camera"][1])
 
     conns = scanner.connections
     topic_counts = {}
@@ -443,15 +455,15 @@ def _decide_clocks(imu: _Series, frames: _FrameSink, truth: _Series) -> dict:
 
     inputs = {"imu": first(imu, 5000)}
     if frames.pending:
-        inputs["camera"] = (np.array([p[0] for p in frames.pending], np.int64),
-                            np.array([p[1] for p in frames.pending], np.int64))
+        frames.clock_sample = (np.array([p[0] for p in frames.pending], np.int64),
+                               np.array([p[1] for p in frames.pending], np.int64))
+    if frames.clock_sample is not None:
+        inputs["camera"] = frames.clock_sample
     if truth.stamps:
         inputs["truth"] = first(truth, 5000)
     clocks = choose_clocks(inputs)
     clocks.setdefault("camera", ("log", 0, "no camera"))
     clocks.setdefault("truth", clocks["imu"])
-    if "camera" in inputs:
-        frames.set_clock(clocks["camera"][0], clocks["camera"][1])
     return clocks
 
 

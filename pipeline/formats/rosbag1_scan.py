@@ -4,7 +4,8 @@ Written here rather than taken from rosbags because rosbags refuses truncated or
 ("Bag index looks damaged", "Bag is not indexed, reindex before reading") and has no recovery mode.
 This reader never needs the index: it walks the records from the start, decompresses each chunk
 (none, bz2, lz4), and finds every message record of a chunk in one numba pass. A chunk cut short by
-the end of the file is decompressed as far as it goes. Tests compare with rosbags on intact bags.
+the end of the file is decompressed as far as it goes (lz4 and uncompressed chunks give back every
+complete message; bz2 only whole 900 kB blocks). Tests compare with rosbags on intact bags.
 
 Format reference: http://wiki.ros.org/Bags/Format/2.0 (records: u32 header length, header fields
 ``name=value`` each with a u32 length, u32 data length, data).

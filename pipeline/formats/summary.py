@@ -1,9 +1,15 @@
-"""What a log holds, read from its index or metadata without decoding messages (``flightfuse inspect``)."""
+"""What a log holds (``flightfuse inspect``): topics, types, counts, rates, gaps and time span.
+
+One streaming pass over the records (no message is decoded), so it works on damaged files too and
+reports what the file declares beside what was actually found.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from pipeline.errors import LogFormatError
 
@@ -13,6 +19,12 @@ class TopicSummary:
     topic: str
     msgtype: str
     count: int
+    declared: int | None = None
+    first_ns: int = 0
+    last_ns: int = 0
+    rate_hz: float = 0.0
+    gaps: int = 0  # intervals longer than 1.5 x the median interval
+    largest_gap_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -21,18 +33,20 @@ class LogSummary:
     format: str
     start_ns: int
     end_ns: int
-    topics: tuple[TopicSummary, ...] = field(default_factory=tuple)
+    topics: tuple[TopicSummary, ...] = ()
+    size_bytes: int = 0
+    truncated: bool = False
+    indexed: bool = True
+    warnings: tuple[str, ...] = field(default_factory=tuple)
 
     @property
     def duration_s(self) -> float:
         return max(self.end_ns - self.start_ns, 0) * 1e-9
 
-    def rate_hz(self, topic: TopicSummary) -> float:
-        return (topic.count - 1) / self.duration_s if self.duration_s > 0 and topic.count > 1 else 0.0
-
 
 def detect_format(path: Path) -> str:
     """Container format from the file's magic bytes (not its name)."""
+    path = Path(path)
     if not path.exists():
         raise LogFormatError(f"{path}: no such file or directory")
     if path.is_dir():
@@ -47,41 +61,44 @@ def detect_format(path: Path) -> str:
         return "mcap"
     if head.startswith(b"#ROSBAG V2.0\n"):
         return "ros1"
+    if head.startswith(b"#ROSBAG V"):
+        raise LogFormatError(f"{path}: ROS bag version {head[9:12].decode(errors='replace')} is not supported (only 2.0)")
     if head.startswith(b"SQLite format 3\x00"):
         return "ros2-db3"
-    raise LogFormatError(f"{path}: not a ROS log (MCAP, ROS 1 bag or ROS 2 bag); starts with {head[:12]!r}")
+    raise LogFormatError(f"{path}: not a ROS log (MCAP, ROS 1 bag or ROS 2 bag); it starts with {head[:12]!r}")
 
 
 def summarize(path: str | Path) -> LogSummary:
-    """Topics, types, counts and time span of a log, from its summary section or index."""
+    """Scan the log once and summarise every topic."""
+    from pipeline.formats.open_log import open_log
+
     path = Path(path)
-    fmt = detect_format(path)
-    if fmt == "mcap":
-        from mcap.reader import make_reader
-
-        with open(path, "rb") as f:
-            try:
-                summary = make_reader(f).get_summary()
-            except Exception as exc:  # the mcap library raises assorted types on damaged files
-                raise LogFormatError(f"{path}: MCAP summary unreadable ({exc})") from None
-        if summary is None or summary.statistics is None:
-            raise LogFormatError(f"{path}: MCAP file has no summary section (truncated?)")
-        stats = summary.statistics
-        topics = tuple(
-            TopicSummary(ch.topic, summary.schemas[ch.schema_id].name if ch.schema_id in summary.schemas else "",
-                         stats.channel_message_counts.get(cid, 0))
-            for cid, ch in sorted(summary.channels.items()))
-        return LogSummary(str(path), fmt, stats.message_start_time, stats.message_end_time, topics)
-    from rosbags.highlevel import AnyReader
-
-    try:
-        with AnyReader([path]) as reader:
-            counts: dict[tuple[str, str], int] = {}
-            for c in reader.connections:
-                counts[(c.topic, c.msgtype)] = counts.get((c.topic, c.msgtype), 0) + c.msgcount
-            topics = tuple(TopicSummary(t, m, n) for (t, m), n in counts.items())
-            return LogSummary(str(path), fmt, reader.start_time, reader.end_time, topics)
-    except LogFormatError:
-        raise
-    except Exception as exc:
-        raise LogFormatError(f"{path}: cannot read the {fmt} index ({exc})") from None
+    scanner = open_log(path)
+    times: dict[int, list[np.ndarray]] = {}
+    for batch in scanner.batches():
+        for cid in np.unique(batch.conn).tolist():
+            times.setdefault(cid, []).append(batch.log_time[batch.conn == cid])
+    rep = scanner.report
+    declared = rep.declared_counts or {}
+    per_topic: dict[tuple[str, str], list[np.ndarray]] = {}
+    for cid, conn in scanner.connections.items():
+        per_topic.setdefault((conn.topic, conn.msgtype), []).extend(times.get(cid, []))
+    topics = []
+    for (topic, msgtype), arrs in per_topic.items():
+        t = np.sort(np.concatenate(arrs)) if arrs else np.zeros(0, np.int64)
+        rate = gaps = 0
+        largest = 0.0
+        if t.size > 1:
+            dt = np.diff(t)
+            med = float(np.median(dt))
+            rate = 1e9 / med if med > 0 else 0.0
+            gaps = int(np.count_nonzero(dt > 1.5 * med)) if med > 0 else 0
+            largest = float(dt.max() * 1e-9)
+        topics.append(TopicSummary(topic, msgtype, int(t.size), declared.get(topic), int(t[0]) if t.size else 0,
+                                   int(t[-1]) if t.size else 0, float(rate), gaps, largest))
+    if not topics and not rep.truncated:
+        raise LogFormatError(f"{path}: the log holds no topics")
+    starts = [t.first_ns for t in topics if t.count]
+    ends = [t.last_ns for t in topics if t.count]
+    return LogSummary(str(path), rep.format, min(starts) if starts else 0, max(ends) if ends else 0, tuple(topics),
+                      rep.size_bytes, rep.truncated, rep.indexed, tuple(rep.warnings))
