@@ -186,6 +186,7 @@ class _progress:
         self.label = label
 
     def __enter__(self):
+        self.quiet = self.quiet or not console.is_terminal  # no bar in pipes and CI logs
         if self.quiet:
             return lambda fraction: None
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 import sys
@@ -31,7 +32,8 @@ def test_simulate_then_inspect(tmp_path):
     assert log.exists() and (tmp_path / "static.mcap.truth.json").exists()
     info = flightfuse("inspect", str(log))
     assert info.returncode == 0, info.stderr
-    assert "/imu/data" in info.stdout and "4000" in info.stdout and "200.00" in info.stdout
+    assert "/imu/data" in info.stdout and " 4000 " in info.stdout
+    assert re.search(r"(199\.9\d|200\.0\d)", info.stdout)  # rate from log times, which carry latency jitter
 
 
 @pytest.mark.parametrize("content", [b"", b"hello world, not a log", b"#ROSBAG V2.0\n\x00\x00"])

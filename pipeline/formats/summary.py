@@ -96,8 +96,9 @@ def summarize(path: str | Path) -> LogSummary:
             largest = float(dt.max() * 1e-9)
         topics.append(TopicSummary(topic, msgtype, int(t.size), declared.get(topic), int(t[0]) if t.size else 0,
                                    int(t[-1]) if t.size else 0, float(rate), gaps, largest))
-    if not topics and not rep.truncated:
-        raise LogFormatError(f"{path}: the log holds no topics")
+    if not topics:
+        raise LogFormatError(f"{path}: truncated before any message could be read" if rep.truncated
+                             else f"{path}: the log holds no topics")
     starts = [t.first_ns for t in topics if t.count]
     ends = [t.last_ns for t in topics if t.count]
     return LogSummary(str(path), rep.format, min(starts) if starts else 0, max(ends) if ends else 0, tuple(topics),
