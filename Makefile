@@ -21,9 +21,9 @@ $(STAMP): pyproject.toml
 
 demo: install
 	$(BIN)/python -m stages.simulate
-	$(BIN)/flightfuse inspect $(SAMPLE)/static.mcap
 	$(BIN)/flightfuse inspect $(SAMPLE)/flight.mcap
-	@echo "sample logs and their truth files are in $(SAMPLE)/"
+	$(BIN)/python -m stages.ingest
+	@echo "sample logs and their truth files: $(SAMPLE)/; per-flight folders: data/flights/"
 
 test: install
 	$(BIN)/python -m pytest -q

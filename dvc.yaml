@@ -13,3 +13,20 @@ stages:
       - data/sample/static.mcap.truth.json
       - data/sample/flight.mcap
       - data/sample/flight.mcap.truth.json
+  ingest:
+    cmd: python -m stages.ingest
+    deps:
+      - stages/ingest.py
+      - pipeline/formats
+      - data/sample/static.mcap
+      - data/sample/flight.mcap
+    params:
+      - ingest
+    outs:
+      - data/flights/static/imu.parquet
+      - data/flights/static/meta.json
+      - data/flights/flight/imu.parquet
+      - data/flights/flight/frames.parquet
+      - data/flights/flight/camera.yaml
+      - data/flights/flight/truth.parquet
+      - data/flights/flight/meta.json

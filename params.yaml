@@ -14,3 +14,8 @@ simulate:
     imu_preset: consumer
     fps: 20
     image_format: jpeg
+ingest:
+  root: data/flights
+  logs:                   # name: log (or name: {log, imu_topic, camera_topic, truth_topic, camchain})
+    static: data/sample/static.mcap
+    flight: data/sample/flight.mcap
