@@ -30,3 +30,18 @@ stages:
       - data/flights/flight/camera.yaml
       - data/flights/flight/truth.parquet
       - data/flights/flight/meta.json
+  allan:
+    cmd: python -m stages.allan
+    deps:
+      - stages/allan.py
+      - pipeline/calib
+      - data/flights/static/imu.parquet
+    params:
+      - allan
+    outs:
+      - data/calib/static_segments.parquet
+      - data/calib/allan.parquet
+      - data/calib/imu_noise.yaml
+      - data/calib/kalibr_imu.yaml
+    plots:
+      - data/calib/allan.png

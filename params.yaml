@@ -19,3 +19,9 @@ ingest:
   logs:                   # name: log (or name: {log, imu_topic, camera_topic, truth_topic, camchain})
     static: data/sample/static.mcap
     flight: data/sample/flight.mcap
+allan:
+  input: data/flights/static      # the calibration log's per-flight folder
+  output: data/calib
+  taus: 100
+  min_segment_s: 10
+  min_static_s: 60

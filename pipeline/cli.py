@@ -178,6 +178,42 @@ def ingest(
     out.print(f"wrote    {output}/")
 
 
+@app.command(epilog="""[b]Examples[/b]
+
+  flightfuse allan data/flights/static -o out/calib        # an ingested per-flight folder
+
+  flightfuse allan static_calibration.bag -o out/calib      # a log: ingested on the way
+
+  flightfuse allan flight.mcap -o out/calib --min-static 30 # a flight's motionless start and end
+""")
+def allan(
+    source: Annotated[Path, typer.Argument(help="A per-flight folder (with imu.parquet) or a log file/bag.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Folder for the calibration outputs.")],
+    taus: Annotated[int, typer.Option(help="Number of log-spaced averaging times.")] = 100,
+    min_segment: Annotated[float, typer.Option(help="Shortest static segment used [s].")] = 10.0,
+    min_static: Annotated[float, typer.Option(help="Least total static time accepted [s].")] = 60.0,
+) -> None:
+    """Allan deviation of the static segments, five-term noise fit, Kalibr imu.yaml and allan.png."""
+    from stages.allan import run_allan
+
+    noise = run_allan(source, output, taus=taus, min_segment_s=min_segment, min_static_s=min_static)
+    out.print(f"static   {noise['static_seconds']:.0f} s in {noise['segments']} segment(s) at {noise['rate_hz']:.1f} Hz")
+    for note in noise["notes"]:
+        console.print(f"[yellow]note:[/yellow] {note}", highlight=False)
+    table = Table(show_header=True, header_style="bold")
+    for col in ("sensor", "axis", "N (white)", "B (bias inst.)", "K (rate RW)", "tau_min [s]"):
+        table.add_column(col)
+    for sensor in ("gyro", "accel"):
+        for axis, e in noise[sensor]["axes"].items():
+            def fmt(term):
+                t = e[term]
+                return f"{t['value']:.3g}" if t["resolved"] else f"< {t['upper_bound']:.2g}"
+            table.add_row(sensor, axis, fmt("white"), fmt("bias_instability"), fmt("rate_random_walk"),
+                          f"{e['classical']['tau_min_s']:.3g}")
+    out.print(table)
+    out.print(f"wrote    {output}/ (allan.parquet, imu_noise.yaml, kalibr_imu.yaml, allan.png, static_segments.parquet)")
+
+
 class _progress:
     """A rich progress bar for one long step, or nothing with --quiet."""
 

@@ -107,7 +107,7 @@ def write_table(table: pa.Table, dest: str | os.PathLike[str], units: Mapping[st
         schema = schema.with_metadata(meta)
     table = table.cast(schema)
     with atomic_path(dest) as tmp:
-        pq.write_table(table, tmp, compression="zstd")
+        pq.write_table(table, tmp, compression="zstd", compression_level=1)
 
 
 def write_json(obj: Any, dest: str | os.PathLike[str]) -> None:
@@ -116,11 +116,14 @@ def write_json(obj: Any, dest: str | os.PathLike[str]) -> None:
         tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
 
 
-def write_yaml(obj: Any, dest: str | os.PathLike[str], header: str = "") -> None:
-    """Write ``obj`` as block-style YAML, atomically, with an optional comment header."""
+def write_yaml(obj: Any, dest: str | os.PathLike[str], header: str = "", flow_lists: bool = True) -> None:
+    """Write ``obj`` as block-style YAML (short lists inline when ``flow_lists``), atomically,
+    with an optional comment header."""
     import yaml
 
-    text = yaml.safe_dump(obj, sort_keys=False, default_flow_style=None)
+    text = yaml.safe_dump(obj, sort_keys=False, default_flow_style=None if flow_lists else False)
+    if flow_lists and text.lstrip().startswith("{"):  # a flat mapping would come out as one flow line
+        text = yaml.safe_dump(obj, sort_keys=False, default_flow_style=False)
     if header:
         text = "".join(f"# {line}\n" if line else "#\n" for line in header.splitlines()) + text
     with atomic_path(dest) as tmp:

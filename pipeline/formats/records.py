@@ -9,7 +9,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
+
+
+@numba.njit(cache=True)
+def _gather(buffer, start, size):
+    out = np.empty((start.shape[0], size), np.uint8)
+    for i in range(start.shape[0]):
+        s = start[i]
+        out[i, :] = buffer[s: s + size]
+    return out
 
 
 def normalize_msgtype(name: str) -> str:
@@ -54,8 +64,7 @@ class RawBatch:
 
     def rows(self, size: int) -> np.ndarray:
         """All payloads as an (n, size) uint8 matrix; every message must be ``size`` bytes long."""
-        idx = self.start[:, None] + np.arange(size)[None, :]
-        return self.buffer[idx]
+        return _gather(self.buffer, self.start.astype(np.int64), int(size))
 
 
 @dataclass

@@ -92,14 +92,15 @@ class Db3Scanner:
     def _to_batch(rows, topic_ids) -> RawBatch:
         if topic_ids is not None:
             rows = [r for r in rows if r[0] in topic_ids]
-        lens = np.fromiter((len(r[2]) for r in rows), dtype=np.int64, count=len(rows))
-        starts = np.zeros(len(rows), dtype=np.int64)
-        if len(rows) > 1:
-            starts[1:] = np.cumsum(lens[:-1])
-        buf = np.frombuffer(b"".join(r[2] for r in rows), dtype=np.uint8)
-        conn = np.fromiter((r[0] for r in rows), dtype=np.int64, count=len(rows))
-        t = np.fromiter((r[1] for r in rows), dtype=np.int64, count=len(rows))
-        return RawBatch(conn, t, starts, lens, buf)
+        if not rows:
+            empty = np.zeros(0, np.int64)
+            return RawBatch(empty, empty, empty, empty, np.zeros(0, np.uint8))
+        ids, times, datas = zip(*rows)
+        lens = np.fromiter(map(len, datas), dtype=np.int64, count=len(datas))
+        starts = np.zeros(len(datas), dtype=np.int64)
+        np.cumsum(lens[:-1], out=starts[1:])
+        buf = np.frombuffer(b"".join(datas), dtype=np.uint8)
+        return RawBatch(np.array(ids, dtype=np.int64), np.array(times, dtype=np.int64), starts, lens, buf)
 
     def close(self) -> None:
         self._db.close()

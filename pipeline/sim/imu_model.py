@@ -89,14 +89,14 @@ class ImuModel:
     name: str
     gyro: SensorErrors
     accel: SensorErrors
-    flicker_tau_min_s: float = 0.05
+    flicker_tau_min_s: float = 0.01
     flicker_tau_max_s: float = 2.0e4
     flicker_poles_per_decade: int = 2
     vibration_hz: float = 73.0
 
     def flicker_time_constants(self, dt: float) -> np.ndarray:
         """Correlation times of the Gauss-Markov processes that make up the flicker noise."""
-        lo = max(self.flicker_tau_min_s, 10.0 * dt)  # below ~10 samples the discrete AR(1) departs from GM
+        lo = max(self.flicker_tau_min_s, 2.0 * dt)  # an AR(1) needs a couple of samples per time constant
         decades = np.log10(self.flicker_tau_max_s / lo)
         n = max(int(np.ceil(decades * self.flicker_poles_per_decade)) + 1, 2)
         return np.geomspace(lo, self.flicker_tau_max_s, n)

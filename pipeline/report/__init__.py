@@ -1,0 +1,1 @@
+"""Plots, reports and exports, every one reproducible from saved results."""
