@@ -23,7 +23,8 @@ demo: install
 	$(BIN)/python -m stages.simulate
 	$(BIN)/flightfuse inspect $(SAMPLE)/flight.mcap
 	$(BIN)/python -m stages.ingest
-	@echo "sample logs and their truth files: $(SAMPLE)/; per-flight folders: data/flights/"
+	$(BIN)/python -m stages.allan
+	@echo "sample logs and truth: $(SAMPLE)/; per-flight folders: data/flights/; IMU calibration: data/calib/ (allan.png)"
 
 test: install
 	$(BIN)/python -m pytest -q

@@ -76,3 +76,29 @@ def test_ingest_refuses_a_non_log_without_output(tmp_path):
     res = flightfuse("ingest", str(bad), "-o", str(tmp_path / "out"))
     assert res.returncode == 2 and res.stderr.count("\n") == 1 and "not a ROS log" in res.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_allan_from_a_static_log(tmp_path):
+    import yaml
+
+    log = tmp_path / "static.mcap"
+    assert flightfuse("simulate", "static", str(log), "--duration", "900", "--seed", "4", "--quiet").returncode == 0
+    res = flightfuse("allan", str(log), "-o", str(tmp_path / "calib"))
+    assert res.returncode == 0, res.stderr
+    for name in ("allan.parquet", "imu_noise.yaml", "kalibr_imu.yaml", "allan.png", "static_segments.parquet"):
+        assert (tmp_path / "calib" / name).exists(), name
+    kalibr = yaml.safe_load((tmp_path / "calib" / "kalibr_imu.yaml").read_text())
+    assert set(kalibr) == {"accelerometer_noise_density", "accelerometer_random_walk", "gyroscope_noise_density",
+                           "gyroscope_random_walk", "rostopic", "update_rate"}
+    truth = __import__("json").loads((tmp_path / "static.mcap.truth.json").read_text())
+    n_true = max(truth["imu"]["model"]["gyro"]["white"])
+    assert abs(kalibr["gyroscope_noise_density"] / n_true - 1) < 0.05
+    assert kalibr["update_rate"] == 200.0 and kalibr["rostopic"] == "/imu/data"
+
+
+def test_allan_on_a_log_that_never_stops_moving(tmp_path):
+    log = tmp_path / "f.mcap"
+    assert flightfuse("simulate", "flight", str(log), "--duration", "120", "--no-camera", "--quiet").returncode == 0
+    res = flightfuse("allan", str(log), "-o", str(tmp_path / "calib"), "--min-static", "120")
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert "static data" in res.stderr and not (tmp_path / "calib").exists()

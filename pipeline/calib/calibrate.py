@@ -87,9 +87,11 @@ def calibrate(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, taus_count:
     rate = 1e9 / dt_ns
     g_clean = np.where(finite[:, None] & ~sat[:, None], gyro, np.nan)
     a_clean = np.where(finite[:, None] & ~sat[:, None], accel, np.nan)
-    # The detector needs finite values: fill the bad samples with a wild value so their windows fail.
-    det_g = np.where(np.isfinite(g_clean), g_clean, 1e3)
-    det_a = np.where(np.isfinite(a_clean), a_clean, 1e3)
+    # The detector needs finite values: saturated samples get a wild value so that their windows fail;
+    # NaN samples get the median so that a few of them do not break a segment (they are then filled
+    # or split like any missing sample).
+    det_g = np.where(sat[:, None], 1e3, np.where(finite[:, None], gyro, np.nanmedian(g_clean, axis=0)))
+    det_a = np.where(sat[:, None], 1e3, np.where(finite[:, None], accel, np.nanmedian(a_clean, axis=0)))
     segs = static_segments(t_ns, det_g, det_a, min_duration_s=min_segment_s)
     if not segs:
         raise CalibrationError(

@@ -6,7 +6,7 @@ per window of ``window_s`` the within-window variances of gyro and accelerometer
 the sensor's own noise level (estimated from the quietest windows), the window-mean rate with the
 segment's bias, and the specific-force magnitude with gravity. Static windows are merged into
 segments; a bump splits a segment (the parts on either side are kept if long enough); a slow tilt
-shows up in the mean rate and ends the segment. Gaps in the timestamps also end a segment.
+shows up in the mean rate and ends the segment. Gaps longer than ``max_gap_s`` also end a segment.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ class Segment:
 
 def static_segments(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, window_s: float = 1.0,
                     min_duration_s: float = 10.0, variance_factor: float = 3.0,
-                    max_gap_factor: float = 1.5) -> list[Segment]:
+                    max_gap_s: float = 0.5) -> list[Segment]:
     """Static segments of an IMU record (t_ns sorted, gyro [rad/s], accel [m/s^2])."""
     t_ns = np.asarray(t_ns, dtype=np.int64)
     n = t_ns.size
@@ -69,8 +69,8 @@ def static_segments(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, windo
         bias = np.median(g_mean[static], axis=0)
         tol = 6.0 * np.sqrt(g_noise / w) + 2e-3
         static &= np.all(np.abs(g_mean - bias) < tol, axis=1)
-    # Timing gaps inside a window end the static run there.
-    gaps = np.diff(t_ns) > max_gap_factor * dt * 1e9
+    # Long timing gaps end the static run there (short ones are filled later, see calibrate).
+    gaps = np.diff(t_ns) > max_gap_s * 1e9
     gap_win = np.zeros(n_win, dtype=bool)
     gap_idx = np.nonzero(gaps[: cut - 1])[0] // w
     gap_win[gap_idx] = True

@@ -173,15 +173,15 @@ def survey_flight(plan: SurveyPlan) -> Trajectory:
         phases.append(Phase("yaw_spin", t, t + 4.0 * sig + margin))
         t += 4.0 * sig + margin
 
-    # Fixed cost of what follows the survey: stop, descent, landing margin, static end.
-    tail = margin + climb_s + 2 * margin + plan.static_end_s
+    # Fixed cost of what follows the survey's stop: descent, landing margin, static end.
+    tail = climb_s + 2 * margin + plan.static_end_s
     leg_s = plan.leg_length_m / plan.speed_m_s
     cross_s = plan.leg_spacing_m / plan.speed_m_s
-    available = plan.duration_s - t - tail
+    available = plan.duration_s - t - tail - margin
     if available < 2 * margin:
         raise ValueError(
             f"duration {plan.duration_s:.0f} s is too short for this flight plan (need at least "
-            f"{t + tail + 2 * margin:.0f} s)"
+            f"{t + tail + 3 * margin:.0f} s)"
         )
     n_legs = int((available - margin + cross_s) // (leg_s + cross_s))
     if n_legs < 1:
