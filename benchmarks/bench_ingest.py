@@ -60,6 +60,21 @@ meta = ingest(sys.argv[1], sys.argv[2])
 print(time.perf_counter() - t0, meta["imu"]["count"], resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
 """
 
+EXTRACT = """
+import sys, time
+import numpy as np
+from pipeline.formats.open_log import open_log
+from pipeline.formats.decode import IMU_FIELDS, decode_header_f64
+t0 = time.perf_counter()
+s = open_log(sys.argv[1]); n = 0
+for b in s.batches():
+    for cid in np.unique(b.conn).tolist():
+        c = s.connections[cid]
+        if c.msgtype == "sensor_msgs/msg/Imu":
+            n += decode_header_f64(b.select(b.conn == cid), c, IMU_FIELDS)[0].size
+print(time.perf_counter() - t0, n)
+"""
+
 
 def py(code: str, *args: str) -> list[str]:
     res = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True)
@@ -80,18 +95,25 @@ def main() -> None:
              ("ros2-mcap", "static_ros2mcap", RAW_ROSBAGS), ("mcap", "static.mcap", RAW_MCAP)]
     py("import pipeline.formats.ingest")  # numba cache warm-up outside the timings
     print(f"IMU extraction, static log {args.hours:g} h at 200 Hz ({int(dur * 200)} messages)")
-    print(f"{'format':14s} {'raw iteration [s]':>18s} {'ingest [s]':>11s} {'ratio':>6s} {'msgs/s (ingest)':>16s}")
+    print("extract = scan + bulk-decode the IMU (what the raw iteration is compared with); ingest adds sorting,")
+    print("clock choice, Parquet writing and the source hash")
+    print(f"{'format':14s} {'raw iteration [s]':>18s} {'extract [s]':>12s} {'ratio':>6s} {'ingest [s]':>11s} {'ratio':>6s}"
+          f" {'msgs/s (extract)':>17s}")
     results = {}
     for fmt, name, raw_code in cases:
         path = args.cache / f"{args.hours:g}h_{name}"
         if not path.exists():
             py(SIM, "static", str(dur), str(path), fmt)
         t_raw, n_raw = py(raw_code, str(path))
+        t_ext, n_ext = py(EXTRACT, str(path))
         with tempfile.TemporaryDirectory() as out:
             t_ing, n_ing, rss = py(INGEST, str(path), out)
-        ratio = float(t_ing) / float(t_raw)
-        results[fmt] = {"raw_s": float(t_raw), "ingest_s": float(t_ing), "ratio": ratio, "messages": int(n_ing)}
-        print(f"{fmt:14s} {float(t_raw):18.2f} {float(t_ing):11.2f} {ratio:6.2f} {int(n_ing) / float(t_ing):16.0f}")
+        assert int(n_ext) == int(n_raw) == int(n_ing)
+        r_ext, r_ing = float(t_ext) / float(t_raw), float(t_ing) / float(t_raw)
+        results[fmt] = {"raw_s": float(t_raw), "extract_s": float(t_ext), "ingest_s": float(t_ing),
+                        "extract_ratio": r_ext, "ingest_ratio": r_ing, "messages": int(n_ing)}
+        print(f"{fmt:14s} {float(t_raw):18.2f} {float(t_ext):12.2f} {r_ext:6.2f} {float(t_ing):11.2f} {r_ing:6.2f}"
+              f" {int(n_ext) / float(t_ext):17.0f}")
 
     # Memory on a multi-GB raw image log: 640x480 mono8 at 20 fps is 6.1 MB/s.
     seconds = max(args.image_gb * 1e9 / (640 * 480 * 20), 120)

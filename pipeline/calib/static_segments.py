@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.sim.trajectory import GRAVITY
+from pipeline.constants import GRAVITY
 
 #: Absolute limits a window must stay under, whatever the noise estimate says (a log that moves all
 #: the time must not be declared static because its quietest windows are loud).

@@ -18,7 +18,7 @@ from scipy.special import erf
 
 from pipeline.so3 import matrix_to_rotvec, quat_from_matrix
 
-GRAVITY = 9.80665  # m/s^2, standard gravity; world ENU has gravity (0, 0, -g)
+from pipeline.constants import GRAVITY  # re-exported: tests and callers import it from here
 _SQRT2 = np.sqrt(2.0)
 _SQRT2PI = np.sqrt(2.0 * np.pi)
 
