@@ -21,7 +21,7 @@ import numba
 import numpy as np
 
 from pipeline.errors import LogFormatError
-from pipeline.formats.records import Connection, RawBatch, ReadReport, normalize_msgtype
+from pipeline.formats.records import Connection, RawBatch, ReadReport, decompress_chunk, normalize_msgtype
 
 MAGIC = b"\x89MCAP0\r\n"
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
@@ -84,24 +84,6 @@ def _parse_channel(b: memoryview) -> tuple[int, int, str, str, dict[str, str]]:
     return cid, sid, topic, enc, meta
 
 
-def _decompress(kind: str, data: bytes, partial: bool) -> bytes:
-    if kind == "":
-        return data
-    if kind == "zstd":
-        import zstandard
-
-        if partial:
-            return zstandard.ZstdDecompressor().decompressobj().decompress(data)
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=1 << 31)
-    if kind == "lz4":
-        import lz4.frame
-
-        if partial:
-            return lz4.frame.LZ4FrameDecompressor().decompress(data)
-        return lz4.frame.decompress(data)
-    raise LogFormatError(f"unsupported MCAP chunk compression {kind!r}")
-
-
 class McapScanner:
     """One front-to-back pass over an MCAP file (see the module docstring)."""
 
@@ -110,7 +92,6 @@ class McapScanner:
         self.report = ReadReport(str(self.path), "mcap", size_bytes=self.path.stat().st_size)
         self.connections: dict[int, Connection] = {}
         self._schemas: dict[int, tuple[str, str, bytes]] = {}
-        self._channel_meta: dict[int, tuple[int, str, str, dict]] = {}
 
     # -- records -------------------------------------------------------------------------------
     def _on_schema(self, content: memoryview) -> None:
@@ -240,7 +221,7 @@ class McapScanner:
         rlen = struct.unpack_from("<Q", mv, o)[0]
         data = bytes(mv[o + 8: o + 8 + rlen])
         try:
-            raw = _decompress(comp, data, partial=False)
+            raw = decompress_chunk(comp, data, False, "MCAP")
             if crc and zlib.crc32(raw) != crc:
                 raise ValueError("CRC mismatch")
             if len(raw) != usize:
@@ -264,7 +245,7 @@ class McapScanner:
         comp, o = _string(mv, 28)
         data = bytes(mv[o + 8:])
         try:
-            raw = _decompress(comp, data, partial=True)
+            raw = decompress_chunk(comp, data, True, "MCAP")
         except Exception:
             return None
         buf = np.frombuffer(raw, dtype=np.uint8)

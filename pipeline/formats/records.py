@@ -88,3 +88,30 @@ class ReadReport:
     @property
     def lost_bytes(self) -> int:
         return max(self.size_bytes - self.complete_bytes, 0) if self.truncated else 0
+
+
+def decompress_chunk(kind: str, data: bytes, partial: bool, container: str) -> bytes:
+    """Decompress a chunk of an MCAP ('' / zstd / lz4) or ROS 1 (none / bz2 / lz4) log.
+
+    With ``partial`` the data is the beginning of a cut-off chunk: stream decompressors return what
+    its bytes hold (zstd and lz4 block by block, bz2 only whole 900 kB blocks).
+    """
+    if kind in ("", "none"):
+        return data
+    if kind == "zstd":
+        import zstandard
+
+        if partial:
+            return zstandard.ZstdDecompressor().decompressobj().decompress(data)
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=1 << 31)
+    if kind == "lz4":
+        import lz4.frame
+
+        return lz4.frame.LZ4FrameDecompressor().decompress(data) if partial else lz4.frame.decompress(data)
+    if kind == "bz2":
+        import bz2
+
+        return bz2.BZ2Decompressor().decompress(data) if partial else bz2.decompress(data)
+    from pipeline.errors import LogFormatError
+
+    raise LogFormatError(f"unsupported {container} chunk compression {kind!r}")

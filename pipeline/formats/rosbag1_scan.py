@@ -21,7 +21,7 @@ import numba
 import numpy as np
 
 from pipeline.errors import LogFormatError
-from pipeline.formats.records import Connection, RawBatch, ReadReport, normalize_msgtype
+from pipeline.formats.records import Connection, RawBatch, ReadReport, decompress_chunk, normalize_msgtype
 
 MAGIC = b"#ROSBAG V2.0\n"
 OP_MSG_DATA, OP_BAG_HEADER, OP_INDEX_DATA, OP_CHUNK, OP_CHUNK_INFO, OP_CONNECTION = 0x02, 0x03, 0x04, 0x05, 0x06, 0x07
@@ -88,20 +88,6 @@ def _walk_chunk(buf, limit):
     return ops[:n], conns[:n], times[:n], hstart[:n], hlen[:n], dstart[:n], dlen[:n], pos
 
 
-def _decompress(kind: str, data: bytes, partial: bool) -> bytes:
-    if kind == "none":
-        return data
-    if kind == "bz2":
-        import bz2
-
-        return bz2.BZ2Decompressor().decompress(data) if partial else bz2.decompress(data)
-    if kind == "lz4":
-        import lz4.frame
-
-        return lz4.frame.LZ4FrameDecompressor().decompress(data) if partial else lz4.frame.decompress(data)
-    raise LogFormatError(f"unsupported ROS 1 chunk compression {kind!r}")
-
-
 class Rosbag1Scanner:
     """One front-to-back pass over a ROS 1 bag (see the module docstring)."""
 
@@ -158,7 +144,7 @@ class Rosbag1Scanner:
                     if op == OP_CHUNK:
                         comp = header.get("compression", b"none").decode()
                         try:
-                            raw = _decompress(comp, f.read(), partial=True)
+                            raw = decompress_chunk(comp, f.read(), True, "ROS 1")
                         except Exception:
                             raw = b""
                         batch = self._records_in(raw)
@@ -174,7 +160,7 @@ class Rosbag1Scanner:
                     size = struct.unpack("<I", header.get("size", b"\0\0\0\0"))[0]
                     data = f.read(dl)
                     try:
-                        raw = _decompress(comp, data, partial=False)
+                        raw = decompress_chunk(comp, data, False, "ROS 1")
                         if len(raw) != size:
                             raise ValueError(f"size {len(raw)} != {size}")
                     except LogFormatError:

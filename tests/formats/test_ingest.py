@@ -215,7 +215,7 @@ def test_out_of_order_duplicate_and_zero_stamps(tmp_path):
     st_rec[[100, 101]] = st_rec[[101, 100]]  # one swapped pair
     st_rec[500] = st_rec[499]  # a duplicate
     st_rec[1500] = 0  # a zero stamp
-    vals = b.write_imu_log(tmp_path / "o.mcap", "mcap", st_rec, log_times=arrival + 300_000)
+    b.write_imu_log(tmp_path / "o.mcap", "mcap", st_rec, log_times=arrival + 300_000)
     meta = ingest(tmp_path / "o.mcap", tmp_path / "out")
     imu = pd.read_parquet(tmp_path / "out" / "imu.parquet")
     assert imu["t_ns"].is_monotonic_increasing and imu["t_ns"].is_unique
