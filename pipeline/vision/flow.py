@@ -1,0 +1,190 @@
+"""Frame stream -> body-frame rotation measurements: tracks, rotation, frames, time, quality."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from pipeline.so3 import matrix_to_rotvec, quat_from_rotvec, quat_to_matrix
+from pipeline.vision.gyro_prior import GyroAttitude
+from pipeline.vision.rotation import rotation_from_flow
+from pipeline.vision.time_offset import estimate_time_offset
+from pipeline.vision.tracker import KltTracker, TrackerConfig
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    K: np.ndarray
+    dist: np.ndarray
+    R_body_cam: np.ndarray  # camera -> body rotation (from T_cam_imu)
+    timeshift_s: float = 0.0  # t_imu = t_cam + timeshift
+
+    @staticmethod
+    def from_camchain(cam: dict) -> "CameraModel":
+        fu, fv, cu, cv = cam["intrinsics"]
+        K = np.array([[fu, 0, cu], [0, fv, cv], [0, 0, 1.0]])
+        d = list(cam.get("distortion_coeffs") or [])
+        dist = np.array((d + [0.0] * 5)[:5] if cam.get("distortion_model", "radtan") in ("radtan", "plumb_bob") else [0.0] * 5)
+        T = np.asarray(cam.get("T_cam_imu") if cam.get("T_cam_imu") is not None else np.eye(4), dtype=float)
+        return CameraModel(K, dist, T[:3, :3].T, float(cam.get("timeshift_cam_imu") or 0.0))
+
+
+@dataclass
+class FlowConfig:
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    min_inliers: int = 25
+    min_inlier_ratio: float = 0.5
+    max_residual_px: float = 1.0
+    max_sigma_deg: float = 0.1
+    # The gyro's rotation over one frame interval is good to ~0.01 deg (white noise ~0.003 deg, a
+    # 0.5 deg/s bias 0.025 deg at 20 fps), so a flow rotation further than this from it is an outlier.
+    gate_deg: float = 0.1
+    # Tracking errors of neighbouring features are correlated (a smooth patch biases them alike), so
+    # the least-squares covariance is optimistic; this factor, measured on simulated flights (median
+    # NEES of ok measurements), makes it honest.
+    cov_scale: float = 2.0
+    time_offset: str | float = "auto"  # "auto" (estimate), "camchain", or seconds
+
+
+@dataclass
+class FlowResult:
+    t0_ns: np.ndarray
+    t1_ns: np.ndarray
+    rotvec: np.ndarray  # (n, 3) body frame, R_b0b1
+    cov: np.ndarray  # (n, 3, 3) body frame
+    tracks: np.ndarray
+    inliers: np.ndarray
+    residual_px: np.ndarray
+    method: list[str]
+    ok: np.ndarray
+    reason: list[str]
+    time_offset_s: float
+    time_offset_estimate_s: float
+    time_offset_sigma_s: float
+    time_offset_source: str
+    gyro_disagreement_deg: np.ndarray
+
+
+def _predictor(model: CameraModel, R_c0c1: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    R10 = R_c0c1.T
+
+    def predict(pts: np.ndarray) -> np.ndarray:
+        x = cv2.undistortPoints(pts.reshape(-1, 1, 2).astype(np.float64), model.K, model.dist).reshape(-1, 2)
+        X = np.column_stack([x, np.ones(x.shape[0])]) @ R10.T
+        img, _ = cv2.projectPoints(X, np.zeros(3), np.zeros(3), model.K, model.dist)
+        return img.reshape(-1, 2)
+
+    return predict
+
+
+def gain_matched(prev: np.ndarray, cur: np.ndarray) -> np.ndarray:
+    """``cur`` scaled to ``prev``'s mean brightness: Lucas-Kanade assumes constant brightness and an
+    auto-exposure step would bias it."""
+    m0, m1 = float(prev.mean()), float(cur.mean())
+    if m1 <= 1.0 or abs(m0 / m1 - 1.0) < 0.02:
+        return cur
+    return cv2.convertScaleAbs(cur, alpha=m0 / m1)
+
+
+def compute_flow(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, gyro: GyroAttitude | None,
+                 config: FlowConfig | None = None, progress: Callable[[int], None] | None = None) -> FlowResult:
+    """Rotation measurements between consecutive frames ``(t_cam_ns, grey image)``."""
+    cfg = config or FlowConfig()
+    tracker = KltTracker(cfg.tracker)
+    shift0 = model.timeshift_s if cfg.time_offset in ("auto", "camchain") else float(cfg.time_offset)
+    R_bc = model.R_body_cam
+    rows = []
+    prev_t = None
+    prev_img = None
+    u_prev = None
+    for i, (t_cam, img) in enumerate(frames):
+        predict = None
+        prior_c = None
+        if prev_t is not None and gyro is not None:
+            t0 = prev_t + int(round(shift0 * 1e9))
+            t1 = t_cam + int(round(shift0 * 1e9))
+            if gyro.covers(np.array([t0, t1])).all():
+                r_b = gyro.relative(np.array([t0]), np.array([t1]))[0]
+                prior_c = R_bc.T @ quat_to_matrix(quat_from_rotvec(r_b)) @ R_bc
+                predict = _predictor(model, prior_c)
+        if prev_img is not None:
+            img_m = gain_matched(prev_img, img)
+        else:
+            img_m = img
+        step = tracker.step(img_m, predict)
+        if step is not None:
+            fr = rotation_from_flow(step.prev, step.cur, model.K, model.dist, prior_c, u_prev=u_prev)
+            good = fr.method == "homography" and fr.inliers >= cfg.min_inliers
+            u_prev = fr.u if good else None  # the smooth-motion prior restarts after a bad pair
+            rows.append((prev_t, t_cam, fr))
+        prev_t, prev_img = t_cam, img
+        if progress:
+            progress(i)
+    n = len(rows)
+    t0c = np.array([r[0] for r in rows], dtype=np.int64)
+    t1c = np.array([r[1] for r in rows], dtype=np.int64)
+    rot_c = np.array([matrix_to_rotvec(r[2].R_c0c1) for r in rows]).reshape(n, 3)
+    rotvec = rot_c @ R_bc.T  # body frame: R_b0b1 = R_bc R_c0c1 R_bc^T, so r_b = R_bc r_c
+    with np.errstate(invalid="ignore"):  # failed fits carry an infinite covariance on purpose
+        cov = cfg.cov_scale * np.array([R_bc @ r[2].cov @ R_bc.T for r in rows]).reshape(n, 3, 3)
+    tracks = np.array([r[2].tracks for r in rows], dtype=np.int64)
+    inliers = np.array([r[2].inliers for r in rows], dtype=np.int64)
+    resid = np.array([r[2].residual_px for r in rows], dtype=np.float64)
+    method = [r[2].method for r in rows]
+
+    ok, reason = _quality(cfg, method, tracks, inliers, resid, cov)
+    # Time: the offset from the data, or as given.
+    est, est_sigma = float("nan"), float("nan")
+    if gyro is not None and n:
+        est, est_sigma, _ = estimate_time_offset(gyro, t0c + int(round(shift0 * 1e9)), t1c + int(round(shift0 * 1e9)),
+                                                 rotvec, ok.copy())
+        if np.isfinite(est):
+            est += shift0
+    if cfg.time_offset == "auto" and np.isfinite(est):
+        offset, source = est, "estimated from the data (flow vs gyro)"
+    elif cfg.time_offset in ("auto", "camchain"):
+        offset, source = model.timeshift_s, "camera.yaml timeshift_cam_imu"
+    else:
+        offset, source = float(cfg.time_offset), "given"
+    shift = int(round(offset * 1e9))
+    t0 = t0c + shift
+    t1 = t1c + shift
+    disagreement = np.full(n, np.nan)
+    if gyro is not None and n:
+        cover = gyro.covers(t0) & gyro.covers(t1)
+        r_g = gyro.relative(t0, t1)
+        disagreement = np.degrees(np.linalg.norm(r_g - rotvec, axis=1))
+        disagreement[~cover] = np.nan
+        bad = cover & (disagreement > cfg.gate_deg)
+        for j in np.nonzero(bad & ok)[0]:
+            reason[j] = f"disagrees with the gyro by {disagreement[j]:.2f} deg"
+        ok &= ~bad
+    return FlowResult(t0, t1, rotvec, cov, tracks, inliers, resid, method, ok, reason, float(offset), float(est),
+                      float(est_sigma), source, disagreement)
+
+
+def _quality(cfg: FlowConfig, method, tracks, inliers, resid, cov) -> tuple[np.ndarray, list[str]]:
+    n = len(method)
+    ok = np.ones(n, dtype=bool)
+    reason = [""] * n
+    sig = np.degrees(np.sqrt(np.max(np.diagonal(cov, axis1=1, axis2=2), axis=1))) if n else np.zeros(0)
+    for j in range(n):
+        why = ""
+        if method[j] == "none":
+            why = f"too few tracks ({tracks[j]}): low texture, blur or a jump" if tracks[j] < cfg.min_inliers else \
+                "no consistent motion model (degenerate fit)"
+        elif inliers[j] < cfg.min_inliers:
+            why = f"too few inliers ({inliers[j]})"
+        elif inliers[j] < cfg.min_inlier_ratio * tracks[j]:
+            why = f"inlier ratio {inliers[j] / max(tracks[j], 1):.2f} is low"
+        elif np.isfinite(resid[j]) and resid[j] > cfg.max_residual_px:
+            why = f"residual {resid[j]:.2f} px is high (blur?)"
+        elif not np.isfinite(sig[j]) or sig[j] > cfg.max_sigma_deg:
+            why = f"poorly conditioned (sigma {sig[j]:.3f} deg)"
+        if why:
+            ok[j] = False
+            reason[j] = why
+    return ok, reason

@@ -1,0 +1,148 @@
+"""Rotation between two views of the ground from tracked points, with its covariance.
+
+A downward camera sees a plane from a short baseline: the essential matrix is degenerate there
+(planar scene, little translation). The homography of the ground plane, H ~ R + t n^T / d, is not:
+it is estimated with RANSAC on undistorted, normalised points (refined by OpenCV on the inliers),
+decomposed with the known intrinsics (``cv2.decomposeHomographyMat``), and of its up to four
+solutions the one closest to the gyro's rotation is kept. A Gauss-Newton step on the inliers over
+(rotation, t/d, n) refines it and gives the covariance of the rotation from the residuals and the
+geometry (J^T J)^-1 s^2. A general, non-planar scene falls back to the essential matrix.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from pipeline.so3 import matrix_to_rotvec
+
+
+@dataclass(frozen=True)
+class FlowRotation:
+    R_c0c1: np.ndarray  # camera at t1 relative to camera at t0 (p_c0 = R_c0c1 p_c1 + ...)
+    cov: np.ndarray  # 3x3 covariance of the rotation vector of R_c0c1 [rad^2], camera frame
+    tracks: int
+    inliers: int
+    residual_px: float
+    method: str  # "homography" | "essential" | "none"
+    u: np.ndarray | None = None  # t/d of the planar fit (camera frame at t1), for the next pair's prior
+
+
+def _exp(v: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula (inline: this runs ~30 times per frame pair inside the refinement)."""
+    th = float(np.sqrt(v @ v))
+    Kx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    if th < 1e-8:
+        return np.eye(3) + Kx + 0.5 * Kx @ Kx
+    return np.eye(3) + (np.sin(th) / th) * Kx + ((1.0 - np.cos(th)) / th**2) * (Kx @ Kx)
+
+
+def _normal_from_angles(a: np.ndarray) -> np.ndarray:
+    n = np.array([np.sin(a[0]) * np.cos(a[1]), np.sin(a[0]) * np.sin(a[1]), np.cos(a[0])])
+    return n
+
+
+def _angles_from_normal(n: np.ndarray) -> np.ndarray:
+    norm = np.linalg.norm(n)
+    n = n / norm if norm > 0 else np.array([0.0, 0.0, 1.0])
+    return np.array([np.arccos(np.clip(n[2], -1, 1)), np.arctan2(n[1], n[0])])
+
+
+def _project(R10: np.ndarray, u: np.ndarray, n: np.ndarray, x0: np.ndarray) -> np.ndarray:
+    H = R10 + np.outer(u, n)
+    p = x0 @ H.T
+    return p[:, :2] / p[:, 2:3]
+
+
+def refine_planar(R10: np.ndarray, u: np.ndarray, n: np.ndarray, x0: np.ndarray, x1: np.ndarray,
+                  iterations: int = 2, u_prior: tuple[np.ndarray, float] | None = None,
+                  pixel_sigma: float = 1e-4) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    """Gauss-Newton on (dtheta, u = t/d, normal angles); returns R10, u, n, rotation covariance, rms.
+
+    With (almost) no translation the plane's normal is unobservable: then only (dtheta, u) are refined.
+    """
+    ang = _angles_from_normal(n)
+    k = 8 if np.linalg.norm(u) > 1e-4 else 6
+
+    def residual(p):
+        nn = _normal_from_angles(ang + p[6:8]) if k == 8 else _normal_from_angles(ang)
+        r = (_project(_exp(p[:3]) @ R10, u + p[3:6], nn, x0) - x1).ravel()
+        if u_prior is None:
+            return r
+        # Smooth motion: t/d changes little between consecutive frame pairs. Expressed as extra
+        # residuals scaled to the pixel noise, this separates rotation from translation, which a
+        # single planar view confuses (a small tilt and a small shift move the image alike).
+        return np.concatenate([r, (u + p[3:6] - u_prior[0]) * (pixel_sigma / u_prior[1])])
+
+    p = np.zeros(8)
+    J = np.zeros((residual(p).size, k))
+    for _ in range(iterations):
+        r0 = residual(p)
+        for j in range(k):
+            e = np.zeros(8)
+            e[j] = 1e-7
+            J[:, j] = (residual(p + e) - r0) / 1e-7
+        JTJ = J.T @ J
+        step = np.linalg.lstsq(JTJ + 1e-12 * np.trace(JTJ) / k * np.eye(k), -J.T @ r0, rcond=None)[0]
+        p[:k] = p[:k] + step
+        if np.linalg.norm(step[:3]) < 1e-10:
+            break
+    r = residual(p)
+    r_pix = r[: 2 * x0.shape[0]]
+    dof = max(r_pix.size - k, 1)
+    s2 = float(r_pix @ r_pix) / dof
+    cov_full = np.linalg.pinv(J.T @ J) * s2
+    R_new = _exp(p[:3]) @ R10
+    # The perturbation is on the left of R10 (R10 = R_c1c0); the caller wants the covariance of
+    # R_c0c1 = R10^T, whose right perturbation is -R10^T dtheta: same covariance rotated by R10^T.
+    cov_rot = R_new.T @ cov_full[:3, :3] @ R_new
+    return R_new, u + p[3:6], _normal_from_angles(ang + p[6:8] if k == 8 else ang), cov_rot, float(np.sqrt(s2))
+
+
+def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: np.ndarray,
+                       R_c0c1_prior: np.ndarray | None, ransac_px: float = 1.0, min_points: int = 12,
+                       u_prev: np.ndarray | None = None) -> FlowRotation:
+    """R_c0c1 from pixel tracks ``pts0`` -> ``pts1`` (n, 2), camera model K / dist, gyro prior."""
+    n = pts0.shape[0]
+    none = FlowRotation(np.eye(3), np.full((3, 3), np.inf), n, 0, float("nan"), "none")
+    if n < min_points:
+        return none
+    f = 0.5 * (K[0, 0] + K[1, 1])
+    x0 = cv2.undistortPoints(pts0.reshape(-1, 1, 2), K, dist).reshape(-1, 2)
+    x1 = cv2.undistortPoints(pts1.reshape(-1, 1, 2), K, dist).reshape(-1, 2)
+    # With a gyro-predicted track set most points are inliers: 200 iterations are plenty.
+    H, mask = cv2.findHomography(x0, x1, cv2.RANSAC, ransac_px / f, maxIters=200, confidence=0.995)
+    if H is None:
+        return none
+    inl = mask.ravel().astype(bool)
+    if inl.sum() < min_points:
+        return FlowRotation(np.eye(3), np.full((3, 3), np.inf), n, int(inl.sum()), float("nan"), "none")
+    count, Rs, ts, ns = cv2.decomposeHomographyMat(H, np.eye(3))
+    prior10 = np.eye(3) if R_c0c1_prior is None else R_c0c1_prior.T
+    best = min(range(count), key=lambda i: np.linalg.norm(matrix_to_rotvec(Rs[i] @ prior10.T)))
+    R10 = Rs[best]
+    # decomposeHomographyMat scales H to unit second singular value: H = R + t n^T with d = 1.
+    u = ts[best].ravel()
+    nrm = ns[best].ravel()
+    # decomposeHomographyMat fixes d = 1 with n of unit length, as our (u, n) do; the sign of the
+    # solution pair is fixed by the chosen R (n points the same way as the previous pair's).
+    X0 = np.column_stack([x0[inl], np.ones(inl.sum())])
+    prior = None
+    if u_prev is not None and np.all(np.isfinite(u_prev)):
+        u_pred = R10 @ u_prev
+        prior = (u_pred, max(0.05 * float(np.linalg.norm(u_pred)), 2e-4))
+        u = u_pred if np.linalg.norm(u - u_pred) > 0.5 * np.linalg.norm(u_pred) + 1e-3 else u
+    R10, u, nrm, cov, rms = refine_planar(R10, u, nrm, X0, x1[inl], u_prior=prior, pixel_sigma=0.3 / f)
+    method = "homography"
+    inlier_ratio = inl.mean()
+    if inlier_ratio < 0.3 and n >= 60:  # many tracks that no plane explains: a general scene
+        E, emask = cv2.findEssentialMat(x0, x1, np.eye(3), cv2.RANSAC, 0.999, ransac_px / f)
+        if E is not None and E.shape == (3, 3):
+            ok, R_e, t_e, pmask = cv2.recoverPose(E, x0, x1, np.eye(3), mask=emask)
+            if ok > inl.sum():
+                R10, inl, method = R_e, pmask.ravel().astype(bool), "essential"
+                cov = np.eye(3) * (1.0 / f) ** 2 / max(ok, 1)
+                rms = float("nan")
+    return FlowRotation(R10.T, cov, n, int(inl.sum()), float(rms * f), method, u if method == "homography" else None)

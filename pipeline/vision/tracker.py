@@ -1,0 +1,108 @@
+"""Persistent sparse tracks: corners followed frame to frame by pyramidal Lucas-Kanade.
+
+Corners (Shi-Tomasi) are detected only when the live tracks run low, away from existing ones. Each
+step starts Lucas-Kanade from a predicted position (the gyro's rotation mapped through the camera
+model, when given), so a small window and one pyramid level suffice even in fast turns; a
+forward-backward check drops tracks that do not come back to where they started.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+
+@dataclass
+class TrackerConfig:
+    max_tracks: int = 200
+    min_tracks: int = 120  # re-detect below this
+    quality: float = 0.01
+    min_distance: int = 12
+    block_size: int = 7
+    window: int = 11
+    levels: int = 1  # pyramid levels above the base (with a good prediction, one is enough)
+    levels_unpredicted: int = 3
+    fb_threshold_px: float = 0.5
+    border_px: int = 8
+
+
+@dataclass
+class TrackStep:
+    """Tracks alive in both the previous and the current frame."""
+
+    ids: np.ndarray
+    prev: np.ndarray  # (n, 2) pixels in the previous frame
+    cur: np.ndarray  # (n, 2) pixels in the current frame
+    detected: int  # corners added on the previous frame before this step
+
+
+@dataclass
+class KltTracker:
+    config: TrackerConfig = field(default_factory=TrackerConfig)
+    _img: np.ndarray | None = None
+    _pts: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
+    _ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    _next_id: int = 0
+
+    def _detect(self, img: np.ndarray) -> int:
+        cfg = self.config
+        want = cfg.max_tracks - self._pts.shape[0]
+        if want <= 0:
+            return 0
+        mask = np.zeros(img.shape, np.uint8)
+        b = cfg.border_px
+        mask[b:-b, b:-b] = 255
+        for x, y in self._pts:
+            cv2.circle(mask, (int(x), int(y)), cfg.min_distance, 0, -1)
+        new = cv2.goodFeaturesToTrack(img, want, cfg.quality, cfg.min_distance, mask=mask, blockSize=cfg.block_size)
+        if new is None:
+            return 0
+        new = new.reshape(-1, 2).astype(np.float32)
+        self._pts = np.vstack([self._pts, new])
+        self._ids = np.concatenate([self._ids, np.arange(self._next_id, self._next_id + new.shape[0])])
+        self._next_id += new.shape[0]
+        return int(new.shape[0])
+
+    def step(self, img: np.ndarray, predict=None) -> TrackStep | None:
+        """Track into ``img``; ``predict(points) -> points`` gives starting positions (or None)."""
+        cfg = self.config
+        if self._img is None:
+            self._img = img
+            self._detect(img)
+            return None
+        detected = 0
+        if self._pts.shape[0] < cfg.min_tracks:
+            detected = self._detect(self._img)
+        if self._pts.shape[0] == 0:
+            self._img = img
+            return TrackStep(np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2)), detected)
+        prev = self._pts.reshape(-1, 1, 2)
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01)
+        win = (cfg.window, cfg.window)
+        if predict is not None:
+            guess = np.asarray(predict(self._pts), np.float32).reshape(-1, 1, 2)
+            cur, st, _ = cv2.calcOpticalFlowPyrLK(self._img, img, prev, guess.copy(), winSize=win, maxLevel=cfg.levels,
+                                                  criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+            levels = cfg.levels
+        else:
+            levels = cfg.levels_unpredicted
+            cur, st, _ = cv2.calcOpticalFlowPyrLK(self._img, img, prev, None, winSize=win, maxLevel=levels, criteria=crit)
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(img, self._img, cur, prev.copy(), winSize=win, maxLevel=levels,
+                                                criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        fb = np.linalg.norm((back - prev).reshape(-1, 2), axis=1)
+        h, w = img.shape[:2]
+        c = cur.reshape(-1, 2)
+        inside = (c[:, 0] >= 0) & (c[:, 1] >= 0) & (c[:, 0] < w - 1) & (c[:, 1] < h - 1)
+        good = (st.ravel() == 1) & (st2.ravel() == 1) & (fb < cfg.fb_threshold_px) & inside
+        out = TrackStep(self._ids[good], self._pts[good].astype(np.float64), c[good].astype(np.float64), detected)
+        self._pts = c[good].astype(np.float32)
+        self._ids = self._ids[good]
+        self._img = img
+        return out
+
+    def drop(self, ids: np.ndarray) -> None:
+        """Forget tracks found to be outliers (so they do not poison the next pairs)."""
+        keep = ~np.isin(self._ids, ids)
+        self._pts, self._ids = self._pts[keep], self._ids[keep]

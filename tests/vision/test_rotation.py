@@ -1,0 +1,90 @@
+"""Rotation from flow on known geometry, frame decoding, and the flow chain on a simulated flight."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.so3 import matrix_to_rotvec, quat_from_rotvec, quat_to_matrix
+from pipeline.vision.decode import to_gray
+from pipeline.vision.rotation import rotation_from_flow
+
+K = np.array([[420.0, 0, 319.5], [0, 420.0, 239.5], [0, 0, 1.0]])
+DIST = np.array([-0.12, 0.05, 1e-4, -2e-4, 0.0])
+
+
+def planar_pair(rng, rv_deg, t=(0.25, 0.0, 0.02), noise_px=0.0):
+    pts = np.column_stack([rng.uniform(-20, 20, 250), rng.uniform(-15, 15, 250), np.full(250, 30.0)])
+    R10 = quat_to_matrix(quat_from_rotvec(np.radians(rv_deg)))
+    p1 = pts @ R10.T + np.asarray(t)
+
+    def proj(P):
+        return cv2.projectPoints(P, np.zeros(3), np.zeros(3), K, DIST)[0].reshape(-1, 2)
+
+    u0, u1 = proj(pts), proj(p1)
+    keep = np.all((u0 > 0) & (u0 < [640, 480]) & (u1 > 0) & (u1 < [640, 480]), axis=1)
+    return (u0[keep] + rng.normal(0, noise_px, (keep.sum(), 2)), u1[keep] + rng.normal(0, noise_px, (keep.sum(), 2)), R10)
+
+
+@pytest.mark.parametrize("rv_deg", [(0.0, 0.0, 0.0), (1.2, -0.7, 2.5), (-2.0, 1.5, -3.0)])
+def test_known_rotation_is_recovered_exactly_from_exact_tracks(rv_deg):
+    u0, u1, R10 = planar_pair(np.random.default_rng(1), rv_deg)
+    fr = rotation_from_flow(u0, u1, K, DIST, R10.T)
+    assert fr.method == "homography"
+    err = np.degrees(np.linalg.norm(matrix_to_rotvec(fr.R_c0c1 @ R10)))
+    assert err < 1e-4
+
+
+def test_pure_rotation_without_translation():
+    u0, u1, R10 = planar_pair(np.random.default_rng(2), (0.5, 0.3, -1.0), t=(0.0, 0.0, 0.0))
+    fr = rotation_from_flow(u0, u1, K, DIST, None)
+    assert np.degrees(np.linalg.norm(matrix_to_rotvec(fr.R_c0c1 @ R10))) < 1e-3
+
+
+def test_noisy_tracks_give_the_advertised_accuracy_and_an_honest_covariance():
+    rng = np.random.default_rng(3)
+    errs, nees = [], []
+    for _ in range(150):
+        u0, u1, R10 = planar_pair(rng, rng.normal(0, 1.5, 3), noise_px=0.05)
+        fr = rotation_from_flow(u0, u1, K, DIST, R10.T)
+        e = matrix_to_rotvec(R10 @ fr.R_c0c1)  # small error rotation
+        errs.append(np.degrees(np.linalg.norm(e)))
+        nees.append(e @ np.linalg.solve(fr.cov, e))
+    assert np.median(errs) < 0.01 and np.quantile(errs, 0.99) < 0.05
+    assert 1.5 < np.mean(nees) < 6.0  # chi2 with 3 dof has mean 3
+
+
+def test_too_few_points_is_flagged_not_guessed():
+    u0, u1, R10 = planar_pair(np.random.default_rng(4), (1, 1, 1))
+    fr = rotation_from_flow(u0[:5], u1[:5], K, DIST, None)
+    assert fr.method == "none" and not np.all(np.isfinite(fr.cov))
+
+
+@pytest.mark.parametrize("encoding", ["mono8", "rgb8", "bgr8", "rgba8", "bgra8", "bayer_rggb8", "mono16", "yuv422", "jpeg", "png"])
+def test_every_encoding_decodes_to_grey(encoding):
+    rng = np.random.default_rng(0)
+    grey = (rng.random((48, 64)) * 255).astype(np.uint8)
+    h, w = grey.shape
+    step = 0
+    if encoding == "mono8":
+        data = grey.tobytes()
+    elif encoding in ("rgb8", "bgr8"):
+        data = np.dstack([grey] * 3).tobytes()
+    elif encoding in ("rgba8", "bgra8"):
+        data = np.dstack([grey] * 3 + [np.full_like(grey, 255)]).tobytes()
+    elif encoding == "bayer_rggb8":
+        data = grey.tobytes()
+    elif encoding == "mono16":
+        data = (grey.astype(np.uint16) * 16).tobytes()
+    elif encoding == "yuv422":
+        uyvy = np.zeros((h, w, 2), np.uint8)
+        uyvy[:, :, 0] = 128
+        uyvy[:, :, 1] = grey
+        data = uyvy.tobytes()
+    else:
+        data = cv2.imencode("." + ("jpg" if encoding == "jpeg" else "png"), grey)[1].tobytes()
+    out = to_gray(encoding, data, w, h, step)
+    assert out.shape == (h, w) and out.dtype == np.uint8
+    if encoding in ("mono8", "rgb8", "bgr8", "rgba8", "bgra8", "png", "yuv422"):
+        assert np.abs(out.astype(int) - grey).max() <= 1
