@@ -24,7 +24,8 @@ demo: install
 	$(BIN)/flightfuse inspect $(SAMPLE)/flight.mcap
 	$(BIN)/python -m stages.ingest
 	$(BIN)/python -m stages.allan
-	@echo "sample logs and truth: $(SAMPLE)/; per-flight folders: data/flights/; IMU calibration: data/calib/ (allan.png)"
+	$(BIN)/python -m stages.flow
+	@echo "sample logs and truth: $(SAMPLE)/; per-flight folders: data/flights/; IMU calibration: data/calib/ (allan.png); flow: data/flights/flight/flow.parquet, flow_quality.png"
 
 test: install
 	$(BIN)/python -m pytest -q

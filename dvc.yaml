@@ -45,3 +45,17 @@ stages:
       - data/calib/kalibr_imu.yaml
     plots:
       - data/calib/allan.png
+  flow:
+    cmd: python -m stages.flow
+    deps:
+      - stages/flow.py
+      - pipeline/vision
+      - data/flights/flight/frames.parquet
+      - data/flights/flight/camera.yaml
+      - data/flights/flight/imu.parquet
+    params:
+      - flow
+    outs:
+      - data/flights/flight/flow.parquet
+    plots:
+      - data/flights/flight/flow_quality.png

@@ -25,3 +25,7 @@ allan:
   taus: 100
   min_segment_s: 10
   min_static_s: 60
+flow:
+  root: data/flights
+  flights: [flight]
+  time_offset: auto               # auto | camchain | seconds (Kalibr timeshift_cam_imu)

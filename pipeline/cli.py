@@ -214,6 +214,36 @@ def allan(
     out.print(f"wrote    {output}/ (allan.parquet, imu_noise.yaml, kalibr_imu.yaml, allan.png, static_segments.parquet)")
 
 
+@app.command(epilog="""[b]Examples[/b]
+
+  flightfuse flow data/flights/flight                  # after flightfuse ingest
+
+  flightfuse flow out/f --time-offset camchain         # keep camera.yaml's timeshift_cam_imu
+
+  flightfuse flow out/f --time-offset 0.012            # a known offset [s]
+""")
+def flow(
+    flight: Annotated[Path, typer.Argument(help="A per-flight folder with frames.parquet, camera.yaml and imu.parquet.")],
+    time_offset: Annotated[str, typer.Option(help="auto (estimate from the data), camchain, or seconds.")] = "auto",
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Optical flow to body-frame rotations between frames: flow.parquet and flow_quality.png."""
+    from stages.flow import run_flow
+
+    offset: str | float = time_offset
+    if time_offset not in ("auto", "camchain"):
+        try:
+            offset = float(time_offset)
+        except ValueError:
+            raise FlightfuseError(f"--time-offset takes auto, camchain or seconds, not {time_offset!r}") from None
+    s = run_flow(flight, offset)
+    out.print(f"pairs    {s['pairs']}, ok {s['ok']} ({100 * s['ok'] / max(s['pairs'], 1):.0f} %)")
+    est = s["time_offset_estimate_s"]
+    out.print(f"offset   {s['time_offset_s'] * 1e3:.2f} ms applied ({s['time_offset_source']})"
+              + (f"; estimate {est * 1e3:.2f} ± {(s['time_offset_estimate_sigma_s'] or 0) * 1e3:.2f} ms" if est is not None else ""))
+    out.print(f"wrote    {flight}/flow.parquet, flow_quality.png")
+
+
 class _progress:
     """A rich progress bar for one long step, or nothing with --quiet."""
 
@@ -254,12 +284,11 @@ def main() -> None:
     except Exception as exc:  # the promise is one clear line, never a traceback (FLIGHTFUSE_DEBUG=1 shows it)
         if os.environ.get("FLIGHTFUSE_DEBUG"):
             raise
-        import click
-
-        if isinstance(exc, click.exceptions.ClickException):
+        # Usage errors from typer's (vendored) click: they know how to print themselves.
+        if hasattr(exc, "show") and hasattr(exc, "exit_code"):
             exc.show()
             sys.exit(exc.exit_code)
-        if isinstance(exc, click.exceptions.Abort):
+        if type(exc).__name__ == "Abort":
             sys.exit(1)
         console.print(f"[red]error:[/red] {type(exc).__name__}: {exc}", highlight=False, soft_wrap=True)
         sys.exit(1)

@@ -60,5 +60,5 @@ def plot_allan(table, noise: dict, path, title: str = "") -> None:
         ax.legend(title="axis (band: 68 % CI, dashed: fit, dotted: terms)", fontsize=8, title_fontsize=8)
     if title:
         fig.suptitle(title, fontsize=11)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, format="png")
     plt.close(fig)

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from pipeline.so3 import matrix_to_rotvec, quat_from_rotvec, quat_to_matrix
-from pipeline.vision.gyro_prior import GyroAttitude
+from pipeline.vision.gyro_prior import GyroAttitude, TiltPrior
 from pipeline.vision.rotation import rotation_from_flow
 from pipeline.vision.time_offset import estimate_time_offset
 from pipeline.vision.tracker import KltTracker, TrackerConfig
@@ -39,13 +39,19 @@ class FlowConfig:
     min_inlier_ratio: float = 0.5
     max_residual_px: float = 1.0
     max_sigma_deg: float = 0.1
-    # The gyro's rotation over one frame interval is good to ~0.01 deg (white noise ~0.003 deg, a
-    # 0.5 deg/s bias 0.025 deg at 20 fps), so a flow rotation further than this from it is an outlier.
-    gate_deg: float = 0.1
+    # Gate against the gyro: over one frame interval the gyro's rotation is good to ~0.01 deg (white
+    # noise ~0.003 deg, motor vibration ~0.01 deg, a 0.5 deg/s bias 0.025 deg at 20 fps). The gate is
+    # gate_factor x the median flow-gyro disagreement of the flight (its typical size, whatever the
+    # IMU), kept within [gate_min_deg, gate_max_deg].
+    gate_factor: float = 3.0
+    gate_min_deg: float = 0.05
+    gate_max_deg: float = 0.5
     # Tracking errors of neighbouring features are correlated (a smooth patch biases them alike), so
     # the least-squares covariance is optimistic; this factor, measured on simulated flights (median
     # NEES of ok measurements), makes it honest.
     cov_scale: float = 2.0
+    smooth_translation: bool = False  # prior: t/d changes little between pairs (lags when accelerating)
+    normal_sigma_deg: float = 3.0  # trust in the tilt prior (gyro drift since the still start)
     time_offset: str | float = "auto"  # "auto" (estimate), "camchain", or seconds
 
 
@@ -90,8 +96,12 @@ def gain_matched(prev: np.ndarray, cur: np.ndarray) -> np.ndarray:
 
 
 def compute_flow(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, gyro: GyroAttitude | None,
-                 config: FlowConfig | None = None, progress: Callable[[int], None] | None = None) -> FlowResult:
-    """Rotation measurements between consecutive frames ``(t_cam_ns, grey image)``."""
+                 config: FlowConfig | None = None, progress: Callable[[int], None] | None = None,
+                 tilt: TiltPrior | None = None) -> FlowResult:
+    """Rotation measurements between consecutive frames ``(t_cam_ns, grey image)``.
+
+    ``tilt`` (optional) supplies the ground's normal in the camera frame as a prior for the planar fit.
+    """
     cfg = config or FlowConfig()
     tracker = KltTracker(cfg.tracker)
     shift0 = model.timeshift_s if cfg.time_offset in ("auto", "camchain") else float(cfg.time_offset)
@@ -116,9 +126,11 @@ def compute_flow(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, g
             img_m = img
         step = tracker.step(img_m, predict)
         if step is not None:
-            fr = rotation_from_flow(step.prev, step.cur, model.K, model.dist, prior_c, u_prev=u_prev)
+            n_prior = tilt.ground_normal_cam(prev_t + int(round(shift0 * 1e9))) if tilt is not None else None
+            fr = rotation_from_flow(step.prev, step.cur, model.K, model.dist, prior_c, u_prev=u_prev,
+                                    normal_prior=n_prior, normal_sigma_rad=np.radians(cfg.normal_sigma_deg))
             good = fr.method == "homography" and fr.inliers >= cfg.min_inliers
-            u_prev = fr.u if good else None  # the smooth-motion prior restarts after a bad pair
+            u_prev = fr.u if (good and cfg.smooth_translation) else None  # restarts after a bad pair
             rows.append((prev_t, t_cam, fr))
         prev_t, prev_img = t_cam, img
         if progress:
@@ -158,7 +170,11 @@ def compute_flow(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, g
         r_g = gyro.relative(t0, t1)
         disagreement = np.degrees(np.linalg.norm(r_g - rotvec, axis=1))
         disagreement[~cover] = np.nan
-        bad = cover & (disagreement > cfg.gate_deg)
+        typical = disagreement[ok & cover]
+        gate = cfg.gate_max_deg
+        if typical.size >= 20:
+            gate = float(np.clip(cfg.gate_factor * np.median(typical), cfg.gate_min_deg, cfg.gate_max_deg))
+        bad = cover & (disagreement > gate)
         for j in np.nonzero(bad & ok)[0]:
             reason[j] = f"disagrees with the gyro by {disagreement[j]:.2f} deg"
         ok &= ~bad

@@ -43,3 +43,32 @@ def static_bias(t_ns: np.ndarray, gyro: np.ndarray, seconds: float = 2.0) -> np.
         return np.zeros(3)
     first = gyro[:n]
     return first.mean(axis=0) if np.all(first.std(axis=0) < 0.05) else np.zeros(3)
+
+
+def initial_tilt(t_ns: np.ndarray, accel: np.ndarray, seconds: float = 2.0) -> np.ndarray | None:
+    """R_world_body at the first sample, roll and pitch from gravity (yaw 0), if the start is still."""
+    n = int(np.searchsorted(t_ns, t_ns[0] + int(seconds * 1e9)))
+    if n < 10:
+        return None
+    a = accel[:n]
+    if np.any(a.std(axis=0) > 0.3) or not 8.0 < np.linalg.norm(a.mean(axis=0)) < 11.6:
+        return None
+    up_b = a.mean(axis=0) / np.linalg.norm(a.mean(axis=0))  # specific force at rest points up
+    rot, _ = Rotation.align_vectors([[0.0, 0.0, 1.0]], [up_b])
+    return rot.as_matrix()
+
+
+@dataclass
+class TiltPrior:
+    """Down (the ground's normal, pointing away from the camera) in the camera frame at any time,
+    from the still start's gravity and the gyro since (drifting like the gyro: a prior, not truth)."""
+
+    gyro: GyroAttitude
+    R_wb0: np.ndarray
+    R_body_cam: np.ndarray
+
+    def ground_normal_cam(self, t_ns: int) -> np.ndarray:
+        base = self.gyro.t_ns[0]
+        s = float(np.clip((t_ns - base) * 1e-9, 0.0, (self.gyro.t_ns[-1] - base) * 1e-9))
+        R_wb = self.R_wb0 @ self.gyro.slerp([s]).as_matrix()[0]
+        return self.R_body_cam.T @ R_wb.T @ np.array([0.0, 0.0, -1.0])

@@ -58,7 +58,8 @@ def _project(R10: np.ndarray, u: np.ndarray, n: np.ndarray, x0: np.ndarray) -> n
 
 def refine_planar(R10: np.ndarray, u: np.ndarray, n: np.ndarray, x0: np.ndarray, x1: np.ndarray,
                   iterations: int = 2, u_prior: tuple[np.ndarray, float] | None = None,
-                  pixel_sigma: float = 1e-4) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+                  pixel_sigma: float = 1e-4, n_prior: tuple[np.ndarray, float] | None = None,
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
     """Gauss-Newton on (dtheta, u = t/d, normal angles); returns R10, u, n, rotation covariance, rms.
 
     With (almost) no translation the plane's normal is unobservable: then only (dtheta, u) are refined.
@@ -69,12 +70,17 @@ def refine_planar(R10: np.ndarray, u: np.ndarray, n: np.ndarray, x0: np.ndarray,
     def residual(p):
         nn = _normal_from_angles(ang + p[6:8]) if k == 8 else _normal_from_angles(ang)
         r = (_project(_exp(p[:3]) @ R10, u + p[3:6], nn, x0) - x1).ravel()
-        if u_prior is None:
-            return r
-        # Smooth motion: t/d changes little between consecutive frame pairs. Expressed as extra
-        # residuals scaled to the pixel noise, this separates rotation from translation, which a
-        # single planar view confuses (a small tilt and a small shift move the image alike).
-        return np.concatenate([r, (u + p[3:6] - u_prior[0]) * (pixel_sigma / u_prior[1])])
+        extra = []
+        if u_prior is not None:
+            # Smooth motion: t/d changes little between consecutive frame pairs. As extra residuals
+            # scaled to the pixel noise, this separates rotation from translation, which a single
+            # planar view confuses (a small tilt and a small shift move the image alike).
+            extra.append((u + p[3:6] - u_prior[0]) * (pixel_sigma / u_prior[1]))
+        if n_prior is not None and k == 8:
+            # The ground's normal in the camera frame: with a short baseline the homography barely
+            # determines it, and every degree of error in it leaks into the rotation.
+            extra.append((nn - n_prior[0]) * (pixel_sigma / n_prior[1]))
+        return np.concatenate([r, *extra]) if extra else r
 
     p = np.zeros(8)
     J = np.zeros((residual(p).size, k))
@@ -103,7 +109,8 @@ def refine_planar(R10: np.ndarray, u: np.ndarray, n: np.ndarray, x0: np.ndarray,
 
 def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: np.ndarray,
                        R_c0c1_prior: np.ndarray | None, ransac_px: float = 1.0, min_points: int = 12,
-                       u_prev: np.ndarray | None = None) -> FlowRotation:
+                       u_prev: np.ndarray | None = None, normal_prior: np.ndarray | None = None,
+                       normal_sigma_rad: float = np.radians(3.0)) -> FlowRotation:
     """R_c0c1 from pixel tracks ``pts0`` -> ``pts1`` (n, 2), camera model K / dist, gyro prior."""
     n = pts0.shape[0]
     none = FlowRotation(np.eye(3), np.full((3, 3), np.inf), n, 0, float("nan"), "none")
@@ -121,11 +128,19 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
         return FlowRotation(np.eye(3), np.full((3, 3), np.inf), n, int(inl.sum()), float("nan"), "none")
     count, Rs, ts, ns = cv2.decomposeHomographyMat(H, np.eye(3))
     prior10 = np.eye(3) if R_c0c1_prior is None else R_c0c1_prior.T
-    best = min(range(count), key=lambda i: np.linalg.norm(matrix_to_rotvec(Rs[i] @ prior10.T)))
+    def score(i: int) -> float:
+        s = float(np.linalg.norm(matrix_to_rotvec(Rs[i] @ prior10.T)))
+        if normal_prior is not None:
+            s += 0.05 * float(np.arccos(np.clip(ns[i].ravel() @ normal_prior, -1.0, 1.0)))
+        return s
+
+    best = min(range(count), key=score)
     R10 = Rs[best]
     # decomposeHomographyMat scales H to unit second singular value: H = R + t n^T with d = 1.
     u = ts[best].ravel()
     nrm = ns[best].ravel()
+    if normal_prior is not None and nrm @ normal_prior < 0:
+        u, nrm = -u, -nrm
     # decomposeHomographyMat fixes d = 1 with n of unit length, as our (u, n) do; the sign of the
     # solution pair is fixed by the chosen R (n points the same way as the previous pair's).
     X0 = np.column_stack([x0[inl], np.ones(inl.sum())])
@@ -134,7 +149,17 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
         u_pred = R10 @ u_prev
         prior = (u_pred, max(0.05 * float(np.linalg.norm(u_pred)), 2e-4))
         u = u_pred if np.linalg.norm(u - u_pred) > 0.5 * np.linalg.norm(u_pred) + 1e-3 else u
-    R10, u, nrm, cov, rms = refine_planar(R10, u, nrm, X0, x1[inl], u_prior=prior, pixel_sigma=0.3 / f)
+    npr = None
+    if normal_prior is not None:
+        npr = (normal_prior, normal_sigma_rad)
+        # Re-express t/d for the prior's normal (H = R + u n^T is fixed: u n^T ~ u' n_prior^T).
+        nrm = normal_prior.copy()
+        Hn = H / np.linalg.svd(H, compute_uv=False)[1]
+        if np.trace(Hn @ R10.T) < 0:
+            Hn = -Hn
+        u = (Hn - R10) @ nrm
+    R10, u, nrm, cov, rms = refine_planar(R10, u, nrm, X0, x1[inl], u_prior=prior, pixel_sigma=0.3 / f,
+                                          n_prior=npr)
     method = "homography"
     inlier_ratio = inl.mean()
     if inlier_ratio < 0.3 and n >= 60:  # many tracks that no plane explains: a general scene

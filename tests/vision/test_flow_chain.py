@@ -6,34 +6,30 @@ import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
-import yaml
 from scipy.spatial.transform import Rotation, Slerp
+
+import dataclasses
+from types import SimpleNamespace
 
 from pipeline.formats.ingest import ingest
 from pipeline.sim.simulate import simulate
-from pipeline.vision.decode import to_gray
-from pipeline.vision.flow import CameraModel, compute_flow
-from pipeline.vision.gyro_prior import GyroAttitude, static_bias
+from stages.flow import run_flow
 from tests.conftest import short_flight
 
 
 @pytest.fixture(scope="module")
 def flow_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("flow")
-    truth = simulate(short_flight(70.0, fps=20.0, texel_m=0.02), root / "f.mcap")
+    # The setting: 640x480 at 20 fps, a survey at the default-like altitude of 25 m.
+    cfg = short_flight(80.0, fps=20.0, texel_m=0.04)
+    cfg = dataclasses.replace(cfg, plan=dataclasses.replace(cfg.plan, altitude_m=25.0))
+    truth = simulate(cfg, root / "f.mcap")
     ingest(root / "f.mcap", root / "f")
-    imu = pd.read_parquet(root / "f" / "imu.parquet")
-    cam = yaml.safe_load((root / "f" / "camera.yaml").read_text())["cam0"]
-    t, g = imu["t_ns"].to_numpy(), imu[["gyro_x", "gyro_y", "gyro_z"]].to_numpy()
-    gyro = GyroAttitude.from_imu(t, g, static_bias(t, g))
-
-    def frames():
-        for b in pq.ParquetFile(root / "f" / "frames.parquet").iter_batches(batch_size=64):
-            c = b.to_pydict()
-            for i in range(len(c["t_ns"])):
-                yield c["t_ns"][i], to_gray(c["encoding"][i], c["data"][i], c["width"][i], c["height"][i], c["step"][i])
-
-    res = compute_flow(frames(), CameraModel.from_camchain(cam), gyro)
+    summary = run_flow(root / "f")  # the stage, as the CLI and DVC run it
+    df = pq.read_table(root / "f" / "flow.parquet").to_pandas()
+    res = SimpleNamespace(t0_ns=df["t0_ns"].to_numpy(), t1_ns=df["t1_ns"].to_numpy(),
+                          rotvec=df[["rx", "ry", "rz"]].to_numpy(), ok=df["ok"].to_numpy(),
+                          reason=df["reason"].tolist(), time_offset_s=summary["time_offset_s"])
     tr = pd.read_parquet(root / "f" / "truth.parquet")
     tt = tr["t_ns"].to_numpy()
     slerp = Slerp((tt - tt[0]) * 1e-9, Rotation.from_quat(tr[["qw", "qx", "qy", "qz"]].to_numpy(), scalar_first=True))
@@ -48,8 +44,14 @@ def flow_run(tmp_path_factory):
 def test_flow_rotations_are_accurate_where_ok(flow_run):
     res, err, _ = flow_run
     ok = res.ok
-    assert ok.mean() > 0.5
+    assert ok.mean() > 0.3  # 70 s with 12 s on the ground and long climbs at low altitude
     assert np.median(err[ok]) <= 0.01
+    assert np.quantile(err[ok], 0.99) <= 0.05
+
+
+def test_the_time_offset_is_estimated(flow_run):
+    res, _, truth = flow_run
+    assert abs(res.time_offset_s - truth["camera"]["timeshift_cam_imu_s"]) < 0.006
 
 
 def test_every_bad_measurement_is_flagged(flow_run):
@@ -61,7 +63,7 @@ def test_every_bad_measurement_is_flagged(flow_run):
 def test_the_blurry_static_start_on_the_ground_is_mostly_flagged(flow_run):
     res, err, truth = flow_run
     t = (res.t0_ns - res.t0_ns[0]) * 1e-9
-    first = t < 5.0  # 0.3 m above a ground texture with 2 cm texels: little usable texture
+    first = t < 5.0  # 0.3 m above a ground texture with 4 cm texels: little usable texture
     assert res.ok[first].mean() < 0.5
     # What passes the gates there is close to the true (zero) rotation.
     assert np.all(err[first & res.ok] < 0.15)

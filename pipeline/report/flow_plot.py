@@ -1,0 +1,37 @@
+"""flow_quality.png: tracks, inliers, residuals, the flow-vs-gyro disagreement and the flags over time,
+drawn from flow.parquet alone."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def plot_flow_quality(df, path, title: str = "") -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = (df["t1_ns"].to_numpy() - df["t0_ns"].iloc[0]) * 1e-9
+    ok = df["ok"].to_numpy()
+    fig, ax = plt.subplots(4, 1, figsize=(12, 9), sharex=True, constrained_layout=True)
+    ax[0].plot(t, df["tracks"], lw=0.8, label="tracks")
+    ax[0].plot(t, df["inliers"], lw=0.8, label="inliers")
+    ax[0].set_ylabel("count")
+    ax[0].legend(fontsize=8)
+    ax[1].semilogy(t, df["residual_px"], lw=0.6)
+    ax[1].set_ylabel("fit residual [px]")
+    sig = np.degrees(np.sqrt(np.maximum.reduce([df["cov_xx"], df["cov_yy"], df["cov_zz"]])))
+    ax[2].semilogy(t, sig, lw=0.6, label="1-sigma (largest axis)")
+    if "gyro_disagreement_deg" in df:
+        ax[2].semilogy(t, df["gyro_disagreement_deg"], lw=0.6, alpha=0.7, label="|flow - gyro|")
+    ax[2].set_ylabel("rotation [deg]")
+    ax[2].legend(fontsize=8)
+    ax[3].fill_between(t, 0, 1, where=~ok, color="tab:red", alpha=0.5, step="mid", label="not ok")
+    ax[3].fill_between(t, 0, 1, where=ok, color="tab:green", alpha=0.3, step="mid", label="ok")
+    ax[3].set_yticks([])
+    ax[3].set_xlabel("time [s]")
+    ax[3].legend(fontsize=8, loc="upper right")
+    fig.suptitle(title or f"flow quality: {ok.mean() * 100:.0f} % of {len(ok)} frame pairs ok", fontsize=11)
+    fig.savefig(path, dpi=100, format="png")
+    plt.close(fig)

@@ -1,0 +1,96 @@
+"""DVC stage ``flow``: frames.parquet + camera.yaml + imu.parquet -> flow.parquet, flow_quality.png.
+
+``run_flow`` is also what ``flightfuse flow`` calls.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import yaml
+
+from pipeline.errors import FlightfuseError
+from pipeline.report.flow_plot import plot_flow_quality
+from pipeline.tables import atomic_path, write_table
+from pipeline.vision.decode import to_gray
+from pipeline.vision.flow import CameraModel, FlowConfig, compute_flow
+from pipeline.vision.gyro_prior import GyroAttitude, TiltPrior, initial_tilt, static_bias
+from stages.common import load_params, run_stage
+
+FLOW_UNITS = {"t0_ns": "ns", "t1_ns": "ns", "rx": "rad", "ry": "rad", "rz": "rad", "residual_px": "px",
+              "gyro_disagreement_deg": "deg", **{f"cov_{a}{b}": "rad^2" for a in "xyz" for b in "xyz"}}
+
+
+def iter_frames(path: Path, undecodable: list[int]):
+    for batch in pq.ParquetFile(path).iter_batches(batch_size=64):
+        c = batch.to_pydict()
+        for i in range(len(c["t_ns"])):
+            try:
+                img = to_gray(c["encoding"][i], c["data"][i], c["width"][i], c["height"][i], c["step"][i],
+                              c["big_endian"][i])
+            except FlightfuseError:
+                undecodable.append(int(c["t_ns"][i]))
+                continue
+            yield int(c["t_ns"][i]), img
+
+
+def run_flow(flight: Path, time_offset: str | float = "auto", progress=None) -> dict:
+    flight = Path(flight)
+    for name in ("frames.parquet", "camera.yaml", "imu.parquet"):
+        if not (flight / name).exists():
+            raise FlightfuseError(f"{flight}: no {name} (ingest a log with a camera topic first)")
+    cam = (yaml.safe_load((flight / "camera.yaml").read_text()) or {}).get("cam0", {})
+    if not cam.get("intrinsics"):
+        raise FlightfuseError(f"{flight}/camera.yaml has no intrinsics (no CameraInfo in the log): pass "
+                              "--camchain to ingest")
+    model = CameraModel.from_camchain(cam)
+    imu = pq.read_table(flight / "imu.parquet").to_pandas()
+    t = imu["t_ns"].to_numpy()
+    g = imu[["gyro_x", "gyro_y", "gyro_z"]].to_numpy()
+    a = imu[["accel_x", "accel_y", "accel_z"]].to_numpy()
+    gyro = GyroAttitude.from_imu(t, g, static_bias(t, g))
+    R0 = initial_tilt(t, a)
+    tilt = TiltPrior(gyro, R0, model.R_body_cam) if R0 is not None else None
+    undecodable: list[int] = []
+    res = compute_flow(iter_frames(flight / "frames.parquet", undecodable), model, gyro,
+                       FlowConfig(time_offset=time_offset), progress=progress, tilt=tilt)
+    if res.t0_ns.size == 0:
+        raise FlightfuseError(f"{flight}: fewer than two decodable frames")
+    cols = {"t0_ns": res.t0_ns, "t1_ns": res.t1_ns, "rx": res.rotvec[:, 0], "ry": res.rotvec[:, 1],
+            "rz": res.rotvec[:, 2]}
+    for i, a_ in enumerate("xyz"):
+        for j, b_ in enumerate("xyz"):
+            cols[f"cov_{a_}{b_}"] = res.cov[:, i, j]
+    cols |= {"tracks": res.tracks, "inliers": res.inliers, "residual_px": res.residual_px,
+             "method": pa.array(res.method), "ok": res.ok, "reason": pa.array(res.reason),
+             "gyro_disagreement_deg": res.gyro_disagreement_deg}
+    summary = {
+        "pairs": int(res.ok.size), "ok": int(res.ok.sum()),
+        "time_offset_s": res.time_offset_s, "time_offset_source": res.time_offset_source,
+        "time_offset_estimate_s": None if not np.isfinite(res.time_offset_estimate_s) else res.time_offset_estimate_s,
+        "time_offset_estimate_sigma_s": None if not np.isfinite(res.time_offset_sigma_s) else res.time_offset_sigma_s,
+        "camera_yaml_timeshift_s": model.timeshift_s, "tilt_prior": tilt is not None,
+        "undecodable_frames": len(undecodable),
+        "frame": "body FLU; rotation vector of R_b0b1 (body at t1 relative to body at t0); times on the IMU clock",
+    }
+    write_table(pa.table(cols), flight / "flow.parquet", FLOW_UNITS, metadata=summary)
+    with atomic_path(flight / "flow_quality.png", suffix=".png") as tmp:
+        plot_flow_quality(pq.read_table(flight / "flow.parquet").to_pandas(), tmp)
+    return summary
+
+
+def main() -> None:
+    params = load_params("flow")
+    root = Path(params.get("root", "data/flights"))
+    for name in params.get("flights", []):
+        s = run_flow(root / name, params.get("time_offset", "auto"))
+        print(f"flow: {root / name}: {s['ok']} of {s['pairs']} pairs ok; camera-IMU offset {s['time_offset_s'] * 1e3:.1f} ms "
+              f"({s['time_offset_source']})")
+
+
+if __name__ == "__main__":
+    run_stage(main)
