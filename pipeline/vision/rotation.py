@@ -57,7 +57,7 @@ def _project(R10: np.ndarray, u: np.ndarray, n: np.ndarray, x0: np.ndarray) -> n
 
 
 def refine_planar(R10: np.ndarray, u: np.ndarray, n: np.ndarray, x0: np.ndarray, x1: np.ndarray,
-                  iterations: int = 2, u_prior: tuple[np.ndarray, float] | None = None,
+                  iterations: int = 1, u_prior: tuple[np.ndarray, float] | None = None,
                   pixel_sigma: float = 1e-4, n_prior: tuple[np.ndarray, float] | None = None,
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
     """Gauss-Newton on (dtheta, u = t/d, normal angles); returns R10, u, n, rotation covariance, rms.
@@ -119,8 +119,9 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
     f = 0.5 * (K[0, 0] + K[1, 1])
     x0 = cv2.undistortPoints(pts0.reshape(-1, 1, 2), K, dist).reshape(-1, 2)
     x1 = cv2.undistortPoints(pts1.reshape(-1, 1, 2), K, dist).reshape(-1, 2)
-    # With a gyro-predicted track set most points are inliers: 200 iterations are plenty.
-    H, mask = cv2.findHomography(x0, x1, cv2.RANSAC, ransac_px / f, maxIters=200, confidence=0.995)
+    # Forward-backward-checked tracks are nearly all inliers: with 90 % of them, 50 RANSAC draws of
+    # four fail to find a clean sample with probability 1e-17.
+    H, mask = cv2.findHomography(x0, x1, cv2.RANSAC, ransac_px / f, maxIters=50, confidence=0.99)
     if H is None:
         return none
     inl = mask.ravel().astype(bool)
@@ -162,8 +163,12 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
                                           n_prior=npr)
     method = "homography"
     inlier_ratio = inl.mean()
-    if inlier_ratio < 0.3 and n >= 60:  # many tracks that no plane explains: a general scene
-        E, emask = cv2.findEssentialMat(x0, x1, np.eye(3), cv2.RANSAC, 0.999, ransac_px / f)
+    # Parallax: the flow left after removing the prior's rotation. Without it the essential matrix is
+    # degenerate (and costly), so it is only tried for many tracks with parallax that no plane explains.
+    X0all = np.column_stack([x0, np.ones(n)]) @ prior10.T
+    parallax = float(np.median(np.linalg.norm(X0all[:, :2] / X0all[:, 2:3] - x1, axis=1))) * f
+    if inlier_ratio < 0.3 and n >= 60 and parallax > 2.0:
+        E, emask = cv2.findEssentialMat(x0, x1, np.eye(3), cv2.RANSAC, 0.999, ransac_px / f, maxIters=200)
         if E is not None and E.shape == (3, 3):
             ok, R_e, t_e, pmask = cv2.recoverPose(E, x0, x1, np.eye(3), mask=emask)
             if ok > inl.sum():

@@ -17,15 +17,17 @@ import numpy as np
 @dataclass
 class TrackerConfig:
     max_tracks: int = 200
-    min_tracks: int = 120  # re-detect below this
+    min_tracks: int = 100  # re-detect below this
     quality: float = 0.01
     min_distance: int = 12
     block_size: int = 7
     window: int = 11
     levels: int = 1  # pyramid levels above the base (with a good prediction, one is enough)
     levels_unpredicted: int = 3
-    fb_threshold_px: float = 0.5
+    fb_threshold_px: float = 1.0
     border_px: int = 8
+    lk_iterations: int = 10
+    retry_frames: int = 10  # after a detection that found little, wait this many frames before the next
 
 
 @dataclass
@@ -45,6 +47,7 @@ class KltTracker:
     _pts: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
     _ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     _next_id: int = 0
+    _cooldown: int = 0
 
     def _detect(self, img: np.ndarray) -> int:
         cfg = self.config
@@ -73,13 +76,18 @@ class KltTracker:
             self._detect(img)
             return None
         detected = 0
-        if self._pts.shape[0] < cfg.min_tracks:
+        self._cooldown = max(self._cooldown - 1, 0)
+        if self._pts.shape[0] < cfg.min_tracks and self._cooldown == 0:
             detected = self._detect(self._img)
+            if self._pts.shape[0] < cfg.min_tracks:
+                # Little texture here (ground too close, blur): detection is the costly half of
+                # tracking, so do not retry on every frame.
+                self._cooldown = cfg.retry_frames
         if self._pts.shape[0] == 0:
             self._img = img
             return TrackStep(np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2)), detected)
         prev = self._pts.reshape(-1, 1, 2)
-        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01)
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.lk_iterations, 0.01)
         win = (cfg.window, cfg.window)
         if predict is not None:
             guess = np.asarray(predict(self._pts), np.float32).reshape(-1, 1, 2)
