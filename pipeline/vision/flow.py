@@ -110,6 +110,7 @@ def compute_flow(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, g
     prev_t = None
     prev_img = None
     u_prev = None
+    essential_wait = 0  # frames before the essential-matrix fallback may be tried again
     for i, (t_cam, img) in enumerate(frames):
         predict = None
         prior_c = None
@@ -128,7 +129,13 @@ def compute_flow(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, g
         if step is not None:
             n_prior = tilt.ground_normal_cam(prev_t + int(round(shift0 * 1e9))) if tilt is not None else None
             fr = rotation_from_flow(step.prev, step.cur, model.K, model.dist, prior_c, u_prev=u_prev,
-                                    normal_prior=n_prior, normal_sigma_rad=np.radians(cfg.normal_sigma_deg))
+                                    normal_prior=n_prior, normal_sigma_rad=np.radians(cfg.normal_sigma_deg),
+                                    try_essential=essential_wait == 0)
+            # The fallback costs ~10 ms; where it did not beat the plane, wait before trying again.
+            if essential_wait:
+                essential_wait -= 1
+            elif fr.method != "essential" and fr.inliers < cfg.min_inlier_ratio * fr.tracks:
+                essential_wait = 20
             good = fr.method == "homography" and fr.inliers >= cfg.min_inliers
             u_prev = fr.u if (good and cfg.smooth_translation) else None  # restarts after a bad pair
             rows.append((prev_t, t_cam, fr))

@@ -110,7 +110,7 @@ def refine_planar(R10: np.ndarray, u: np.ndarray, n: np.ndarray, x0: np.ndarray,
 def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: np.ndarray,
                        R_c0c1_prior: np.ndarray | None, ransac_px: float = 1.0, min_points: int = 12,
                        u_prev: np.ndarray | None = None, normal_prior: np.ndarray | None = None,
-                       normal_sigma_rad: float = np.radians(3.0)) -> FlowRotation:
+                       normal_sigma_rad: float = np.radians(3.0), try_essential: bool = True) -> FlowRotation:
     """R_c0c1 from pixel tracks ``pts0`` -> ``pts1`` (n, 2), camera model K / dist, gyro prior."""
     n = pts0.shape[0]
     none = FlowRotation(np.eye(3), np.full((3, 3), np.inf), n, 0, float("nan"), "none")
@@ -130,7 +130,8 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
     count, Rs, ts, ns = cv2.decomposeHomographyMat(H, np.eye(3))
     prior10 = np.eye(3) if R_c0c1_prior is None else R_c0c1_prior.T
     def score(i: int) -> float:
-        s = float(np.linalg.norm(matrix_to_rotvec(Rs[i] @ prior10.T)))
+        # Angle between the solution and the prior, from the trace (cheaper than a rotation vector).
+        s = float(np.arccos(np.clip((np.trace(Rs[i] @ prior10.T) - 1.0) / 2.0, -1.0, 1.0)))
         if normal_prior is not None:
             s += 0.05 * float(np.arccos(np.clip(ns[i].ravel() @ normal_prior, -1.0, 1.0)))
         return s
@@ -167,7 +168,7 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
     # degenerate (and costly), so it is only tried for many tracks with parallax that no plane explains.
     X0all = np.column_stack([x0, np.ones(n)]) @ prior10.T
     parallax = float(np.median(np.linalg.norm(X0all[:, :2] / X0all[:, 2:3] - x1, axis=1))) * f
-    if inlier_ratio < 0.3 and n >= 60 and parallax > 2.0:
+    if try_essential and inlier_ratio < 0.3 and n >= 60 and parallax > 2.0:
         E, emask = cv2.findEssentialMat(x0, x1, np.eye(3), cv2.RANSAC, 0.999, ransac_px / f, maxIters=200)
         if E is not None and E.shape == (3, 3):
             ok, R_e, t_e, pmask = cv2.recoverPose(E, x0, x1, np.eye(3), mask=emask)

@@ -97,7 +97,9 @@ class KltTracker:
         else:
             levels = cfg.levels_unpredicted
             cur, st, _ = cv2.calcOpticalFlowPyrLK(self._img, img, prev, None, winSize=win, maxLevel=levels, criteria=crit)
-        back, st2, _ = cv2.calcOpticalFlowPyrLK(img, self._img, cur, prev.copy(), winSize=win, maxLevel=levels,
+        # The backward check starts at the original positions, a fraction of a pixel away for a good
+        # track: no pyramid is needed for it (a track that needs one has failed anyway).
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(img, self._img, cur, prev.copy(), winSize=win, maxLevel=0,
                                                 criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         fb = np.linalg.norm((back - prev).reshape(-1, 2), axis=1)
         h, w = img.shape[:2]
