@@ -25,7 +25,8 @@ demo: install
 	$(BIN)/python -m stages.ingest
 	$(BIN)/python -m stages.allan
 	$(BIN)/python -m stages.flow
-	@echo "sample logs and truth: $(SAMPLE)/; per-flight folders: data/flights/; IMU calibration: data/calib/ (allan.png); flow: data/flights/flight/flow.parquet, flow_quality.png"
+	$(BIN)/python -m stages.fuse
+	@echo "sample logs and truth: $(SAMPLE)/; per-flight folders: data/flights/; IMU calibration: data/calib/ (allan.png); flow and fused attitude: data/flights/flight/ (flow.parquet, attitude.parquet, metrics.json)"
 
 test: install
 	$(BIN)/python -m pytest -q

@@ -59,3 +59,18 @@ stages:
       - data/flights/flight/flow.parquet
     plots:
       - data/flights/flight/flow_quality.png
+  fuse:
+    cmd: python -m stages.fuse
+    deps:
+      - stages/fuse.py
+      - pipeline/estimation
+      - data/flights/flight/imu.parquet
+      - data/flights/flight/flow.parquet
+      - data/calib/imu_noise.yaml
+    params:
+      - fuse
+    outs:
+      - data/flights/flight/attitude.parquet
+    metrics:
+      - data/flights/flight/metrics.json:
+          cache: false

@@ -29,3 +29,7 @@ flow:
   root: data/flights
   flights: [flight]
   time_offset: auto               # auto | camchain | seconds (Kalibr timeshift_cam_imu)
+fuse:
+  root: data/flights
+  flights: [flight]
+  noise: data/calib/imu_noise.yaml

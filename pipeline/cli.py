@@ -62,25 +62,25 @@ def _parse_overrides(items: list[str]) -> dict[str, object]:
 def simulate(
     kind: Annotated[Kind, typer.Argument(help="static: motionless level IMU (calibration log); flight: a multirotor survey.")],
     output: Annotated[Path, typer.Argument(help="Log to write: *.mcap, *.bag, or a ROS 2 bag directory.")],
-    duration: Annotated[float, typer.Option(help="Length of the log [s].")] = 180.0,
+    duration: Annotated[float, typer.Option(help="Length of the log \\[s].")] = 180.0,
     seed: Annotated[int, typer.Option(help="Random seed: same seed, same log.")] = 0,
     format: Annotated[Optional[LogFormat], typer.Option("--format", help="Container (default: from the file name).")] = None,
     compression: Annotated[str, typer.Option(help="MCAP: zstd|lz4|none; ROS 1: none|bz2|lz4.")] = "none",
     imu_preset: Annotated[str, typer.Option(help="IMU error preset: consumer or tactical.")] = "consumer",
-    imu_rate: Annotated[float, typer.Option(help="IMU sample rate [Hz].")] = 200.0,
+    imu_rate: Annotated[float, typer.Option(help="IMU sample rate \\[Hz].")] = 200.0,
     set_: Annotated[list[str], typer.Option("--set", help="Override an error term, e.g. gyro.white=1e-4 or accel.rate_ramp=[0,0,1e-6].")] = [],
     camera: Annotated[Optional[bool], typer.Option("--camera/--no-camera", help="Record the downward camera (default: flight yes, static no).")] = None,
-    fps: Annotated[float, typer.Option(help="Camera frame rate [Hz].")] = 20.0,
+    fps: Annotated[float, typer.Option(help="Camera frame rate \\[Hz].")] = 20.0,
     image: Annotated[str, typer.Option(help="jpeg (CompressedImage) or raw (mono8 Image).")] = "jpeg",
-    width: Annotated[int, typer.Option(help="Image width [px].")] = 640,
-    height: Annotated[int, typer.Option(help="Image height [px].")] = 480,
-    focal: Annotated[float, typer.Option(help="Focal length [px].")] = 420.0,
+    width: Annotated[int, typer.Option(help="Image width \\[px].")] = 640,
+    height: Annotated[int, typer.Option(help="Image height \\[px].")] = 480,
+    focal: Annotated[float, typer.Option(help="Focal length \\[px].")] = 420.0,
     distortion: Annotated[bool, typer.Option("--distortion/--no-distortion", help="Mild plumb_bob lens distortion.")] = True,
-    time_offset: Annotated[float, typer.Option(help="Kalibr timeshift_cam_imu [s]: t_imu = t_cam + offset.")] = 0.012,
-    misalignment: Annotated[float, typer.Option(help="Camera mount misalignment [deg].")] = 1.5,
+    time_offset: Annotated[float, typer.Option(help="Kalibr timeshift_cam_imu \\[s]: t_imu = t_cam + offset.")] = 0.012,
+    misalignment: Annotated[float, typer.Option(help="Camera mount misalignment \\[deg].")] = 1.5,
     truth: Annotated[Optional[bool], typer.Option("--truth/--no-truth", help="Record ground-truth poses (default: flight yes, static no).")] = None,
-    altitude: Annotated[float, typer.Option(help="Survey altitude [m].")] = 30.0,
-    speed: Annotated[float, typer.Option(help="Survey speed [m/s].")] = 5.0,
+    altitude: Annotated[float, typer.Option(help="Survey altitude \\[m].")] = 30.0,
+    speed: Annotated[float, typer.Option(help="Survey speed \\[m/s].")] = 5.0,
     drop_rate: Annotated[float, typer.Option(help="Fraction of IMU samples missing from the log.")] = 0.0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
@@ -190,8 +190,8 @@ def allan(
     source: Annotated[Path, typer.Argument(help="A per-flight folder (with imu.parquet) or a log file/bag.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Folder for the calibration outputs.")],
     taus: Annotated[int, typer.Option(help="Number of log-spaced averaging times.")] = 100,
-    min_segment: Annotated[float, typer.Option(help="Shortest static segment used [s].")] = 10.0,
-    min_static: Annotated[float, typer.Option(help="Least total static time accepted [s].")] = 60.0,
+    min_segment: Annotated[float, typer.Option(help="Shortest static segment used \\[s].")] = 10.0,
+    min_static: Annotated[float, typer.Option(help="Least total static time accepted \\[s].")] = 60.0,
 ) -> None:
     """Allan deviation of the static segments, five-term noise fit, Kalibr imu.yaml and allan.png."""
     from stages.allan import run_allan
@@ -242,6 +242,38 @@ def flow(
     out.print(f"offset   {s['time_offset_s'] * 1e3:.2f} ms applied ({s['time_offset_source']})"
               + (f"; estimate {est * 1e3:.2f} ± {(s['time_offset_estimate_sigma_s'] or 0) * 1e3:.2f} ms" if est is not None else ""))
     out.print(f"wrote    {flight}/flow.parquet, flow_quality.png")
+
+
+@app.command(epilog="""[b]Examples[/b]
+
+  flightfuse fuse data/flights/flight --noise data/calib/imu_noise.yaml
+
+  flightfuse fuse out/f --noise kalibr_imu.yaml
+""")
+def fuse(
+    flight: Annotated[Path, typer.Argument(help="A per-flight folder (imu.parquet; flow.parquet and truth.parquet if present).")],
+    noise: Annotated[Path, typer.Option(help="imu_noise.yaml from flightfuse allan, or a Kalibr imu.yaml.")],
+) -> None:
+    """Re-run the attitude estimators (gyro only, AHRS, fused with flow): attitude.parquet, metrics.json."""
+    from stages.fuse import run_fuse
+
+    r = run_fuse(flight, noise)
+    out.print(f"noise    {r['noise_source']}")
+    out.print(f"heading  from {r['initialisation']['heading']}; still start {r['initialisation']['static_start_s']:.1f} s")
+    if r["estimators"]:
+        table = Table(show_header=True, header_style="bold")
+        for col in ("estimator", "roll", "pitch", "yaw", "total", "max total", "NEES in 95 %"):
+            table.add_column(col, justify="right")
+        for name, m in r["estimators"].items():
+            e = m["rmse_deg"]
+            nees = m.get("nees_inside_95")
+            table.add_row(name, f"{e['roll']:.3f}", f"{e['pitch']:.3f}", f"{e['yaw']:.3f}", f"{e['total']:.3f}",
+                          f"{m['max_deg']['total']:.3f}", "-" if nees is None else f"{100 * nees:.0f} %")
+        out.print("RMSE against truth \\[deg]:")
+        out.print(table)
+    for n in r.get("notes", []):
+        console.print(f"[yellow]note:[/yellow] {n}", highlight=False)
+    out.print(f"wrote    {flight}/attitude.parquet, metrics.json")
 
 
 class _progress:

@@ -1,0 +1,106 @@
+"""DVC stage ``fuse``: imu.parquet (+ flow.parquet, truth.parquet) and imu_noise.yaml ->
+attitude.parquet (every estimator) and metrics.json. ``run_fuse`` is what ``flightfuse fuse`` calls."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import yaml
+from scipy.spatial.transform import Rotation, Slerp
+
+from pipeline.errors import FlightfuseError
+from pipeline.estimation.eskf import GyroNoise
+from pipeline.estimation.fuse import estimate_all, metrics
+from pipeline.tables import write_json, write_table
+from stages.common import load_params, run_stage
+
+ATT_UNITS = {"t_ns": "ns", "roll": "rad", "pitch": "rad", "yaw": "rad", "bias_x": "rad/s", "bias_y": "rad/s",
+             "bias_z": "rad/s", "sigma_roll": "rad", "sigma_pitch": "rad", "sigma_yaw": "rad"}
+
+
+def load_noise(path: Path, imu_rate_hz: float) -> tuple[GyroNoise, str]:
+    doc = yaml.safe_load(Path(path).read_text()) or {}
+    if "gyro" in doc and "filter" in doc["gyro"]:
+        f = doc["gyro"]["filter"]
+        rate = float(doc.get("rate_hz", imu_rate_hz))
+        note = f"flightfuse imu_noise.yaml ({path})"
+        if abs(rate / imu_rate_hz - 1) > 0.05:
+            note += f"; calibrated at {rate:g} Hz, flight at {imu_rate_hz:g} Hz (densities are rate-independent)"
+        return GyroNoise(f["white"], f["rate_random_walk"], f["bias_instability"], f["correlation_time_s"]), note
+    cal = doc.get("imu0", doc)
+    if "gyroscope_noise_density" in cal:
+        return (GyroNoise(float(cal["gyroscope_noise_density"]), float(cal["gyroscope_random_walk"]), 0.0, 100.0),
+                f"Kalibr imu.yaml ({path})")
+    raise FlightfuseError(f"{path}: neither a flightfuse imu_noise.yaml nor a Kalibr imu.yaml")
+
+
+def run_fuse(flight: Path, noise_file: Path) -> dict:
+    flight = Path(flight)
+    if not (flight / "imu.parquet").exists():
+        raise FlightfuseError(f"{flight}: no imu.parquet (run flightfuse ingest first)")
+    imu = pq.read_table(flight / "imu.parquet").to_pandas()
+    t = imu["t_ns"].to_numpy()
+    g = imu[["gyro_x", "gyro_y", "gyro_z"]].to_numpy()
+    a = imu[["accel_x", "accel_y", "accel_z"]].to_numpy()
+    noise, noise_source = load_noise(Path(noise_file), 1e9 / float(np.median(np.diff(t))))
+    flow = None
+    if (flight / "flow.parquet").exists():
+        fl = pq.read_table(flight / "flow.parquet").to_pandas()
+        flow = {"t0_ns": fl["t0_ns"].to_numpy(), "t1_ns": fl["t1_ns"].to_numpy(),
+                "rotvec": fl[["rx", "ry", "rz"]].to_numpy(),
+                "cov": fl[[f"cov_{i}{j}" for i in "xyz" for j in "xyz"]].to_numpy().reshape(-1, 3, 3),
+                "ok": fl["ok"].to_numpy()}
+    truth = pq.read_table(flight / "truth.parquet").to_pandas() if (flight / "truth.parquet").exists() else None
+    q0 = truth[["qw", "qx", "qy", "qz"]].to_numpy()[0] if truth is not None else None
+    est, init, info = estimate_all(t, g, a, noise, flow, q0)
+
+    cols: dict[str, list] = {}
+    for name, (q, bias, sig, _) in est.items():
+        eul = Rotation.from_quat(q, scalar_first=True).as_euler("ZYX")[:, ::-1]
+        part = {"t_ns": t, "estimator": np.full(t.size, name), "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2],
+                "qz": q[:, 3], "roll": eul[:, 0], "pitch": eul[:, 1], "yaw": eul[:, 2], "bias_x": bias[:, 0],
+                "bias_y": bias[:, 1], "bias_z": bias[:, 2]}
+        s = sig if sig is not None else np.full((t.size, 3), np.nan)
+        part |= {"sigma_roll": s[:, 0], "sigma_pitch": s[:, 1], "sigma_yaw": s[:, 2]}
+        for k, v in part.items():
+            cols.setdefault(k, []).append(v)
+    table = pa.table({k: np.concatenate(v) for k, v in cols.items()})
+    write_table(table, flight / "attitude.parquet", ATT_UNITS,
+                metadata={"frame": "quaternion w,x,y,z body(FLU)->world(ENU); sigmas are of the body-frame "
+                                   "attitude error about each body axis"})
+    result = {"noise_source": noise_source, "initialisation": {"static_start_s": init.static_s,
+                                                               "heading": init.heading_source, "notes": init.notes},
+              "flow": None if flow is None else {"pairs": int(flow["ok"].size), "ok": int(flow["ok"].sum())},
+              "filters": info, "estimators": {}}
+    if flow is None:
+        result["notes"] = ["no flow.parquet: only imu_only and ahrs were run"]
+    if truth is not None:
+        tt = truth["t_ns"].to_numpy()
+        slerp = Slerp((tt - tt[0]) * 1e-9, Rotation.from_quat(truth[["qw", "qx", "qy", "qz"]].to_numpy(), scalar_first=True))
+        m = (t >= tt[0]) & (t <= tt[-1])
+        q_true = slerp((t[m] - tt[0]) * 1e-9).as_quat(scalar_first=True)
+        for name, (q, _, _, P) in est.items():
+            result["estimators"][name] = metrics(t[m], q[m], q_true, P[m] if P is not None else None)
+        result["truth"] = "truth.parquet"
+    else:
+        result["truth"] = None
+        result["notes"] = result.get("notes", []) + ["no ground truth: no error metrics; compare the estimators"]
+    write_json(result, flight / "metrics.json")
+    return result
+
+
+def main() -> None:
+    params = load_params("fuse")
+    root = Path(params.get("root", "data/flights"))
+    for name in params.get("flights", []):
+        r = run_fuse(root / name, Path(params["noise"]))
+        rm = {k: round(v["rmse_deg"]["total"], 3) for k, v in r["estimators"].items()}
+        print(f"fuse: {root / name}: total-angle RMSE [deg] {json.dumps(rm)}")
+
+
+if __name__ == "__main__":
+    run_stage(main)

@@ -1,0 +1,77 @@
+"""The fused estimator on a simulated flight whose gyro bias drifts after the still start."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline.estimation.eskf import FilterConfig, GyroNoise, run_filter
+from pipeline.formats.ingest import ingest
+from pipeline.sim.simulate import simulate
+from stages.flow import run_flow
+from stages.fuse import run_fuse
+from tests.conftest import short_flight
+
+NOISE_YAML = """
+gyro:
+  filter: {white: 2.0e-4, bias_instability: 4.8e-5, rate_random_walk: 3.0e-6, correlation_time_s: 100.0}
+rate_hz: 200.0
+"""
+
+
+@pytest.fixture(scope="module")
+def fused(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fuse")
+    cfg = short_flight(90.0, fps=20.0, texel_m=0.04)
+    # A warm-up drift of up to 0.9 deg/s that the still start cannot see (time constant 40 s).
+    cfg = dataclasses.replace(cfg, plan=dataclasses.replace(cfg.plan, altitude_m=25.0),
+                              imu_overrides={"gyro.thermal_drift": [0.01, -0.01, 0.015],
+                                             "gyro.thermal_time_constant_s": 40.0})
+    simulate(cfg, root / "f.mcap")
+    ingest(root / "f.mcap", root / "f")
+    run_flow(root / "f")
+    (root / "noise.yaml").write_text(NOISE_YAML)
+    return root / "f", run_fuse(root / "f", root / "noise.yaml")
+
+
+def test_flow_fusion_beats_gyro_integration_under_an_unknown_bias(fused):
+    _, r = fused
+    total = {k: v["rmse_deg"]["total"] for k, v in r["estimators"].items()}
+    assert set(total) == {"imu_only", "ahrs", "fused"}
+    assert total["imu_only"] > 5.0  # the drift really hurts
+    assert total["fused"] < 0.6 * total["imu_only"]
+    assert r["estimators"]["fused"]["rmse_deg"]["yaw"] < 0.5 * r["estimators"]["imu_only"]["rmse_deg"]["yaw"]
+    assert r["filters"]["fused"]["flow_used"] > 100
+
+
+def test_outputs_carry_every_estimator_with_units(fused):
+    flight, r = fused
+    t = pq.read_table(flight / "attitude.parquet")
+    assert set(t.column("estimator").to_pylist()) == {"imu_only", "ahrs", "fused"}
+    assert t.schema.field("roll").metadata[b"unit"] == b"rad"
+    q = np.stack([t.column(c).to_numpy() for c in ("qw", "qx", "qy", "qz")], axis=1)
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)
+    doc = json.loads((flight / "metrics.json").read_text())
+    assert doc["noise_source"].startswith("flightfuse imu_noise.yaml")
+    assert doc["initialisation"]["heading"] == "first ground-truth sample"
+
+
+def test_a_still_imu_stays_put_and_its_filter_is_consistent():
+    rng = np.random.default_rng(0)
+    n = 20_000
+    t = (np.arange(n) * 5_000_000).astype(np.int64)
+    N = 2e-4
+    gyro = rng.normal(0, N * np.sqrt(200.0), (n, 3)) + [1e-3, -2e-3, 5e-4]
+    accel = rng.normal(0, 0.02, (n, 3)) + [0, 0, 9.80665]
+    P0 = np.diag([1e-4] * 3 + [1e-5] * 3)
+    out = run_filter(t, gyro, accel, np.eye(3), np.zeros(3), P0, GyroNoise(N, 3e-6, 4.8e-5, 100.0),
+                     FilterConfig(use_flow=False))
+    # Roll and pitch held by gravity; the x/y bias found from it.
+    tilt = np.degrees(np.arccos(np.clip(out.R[-1][2, 2], -1, 1)))
+    assert tilt < 0.2
+    np.testing.assert_allclose(out.bias[-1, :2], [1e-3, -2e-3], atol=3e-4)
