@@ -53,8 +53,18 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None) -> 
     g = imu[["gyro_x", "gyro_y", "gyro_z"]].to_numpy()
     a = imu[["accel_x", "accel_y", "accel_z"]].to_numpy()
     gyro = GyroAttitude.from_imu(t, g, static_bias(t, g))
-    R0 = initial_tilt(t, a)
-    tilt = TiltPrior(gyro, R0, model.R_body_cam) if R0 is not None else None
+    tilt = None
+    if initial_tilt(t, a) is not None:
+        # The ground's normal prior comes from the AHRS (gyro + accelerometer gravity): its tilt does
+        # not drift like the gyro's alone, and every degree of tilt error biases the flow rotation.
+        from pipeline.estimation.eskf import FilterConfig, GyroNoise, run_filter
+        from pipeline.estimation.fuse import initialise
+        from pipeline.so3 import quat_from_matrix
+
+        init = initialise(t, g, a, None)
+        P0 = np.diag([np.radians(1.0) ** 2] * 2 + [np.pi**2] + [1e-8] * 3)
+        ahrs = run_filter(t, g, a, init.R0, init.bias, P0, GyroNoise(2e-4, 1e-5, 5e-5, 100.0), FilterConfig(use_flow=False))
+        tilt = TiltPrior(GyroAttitude(t, quat_from_matrix(ahrs.R)), np.eye(3), model.R_body_cam)
     undecodable: list[int] = []
     res = compute_flow(iter_frames(flight / "frames.parquet", undecodable), model, gyro,
                        FlowConfig(time_offset=time_offset), progress=progress, tilt=tilt)
