@@ -19,9 +19,17 @@ def load_params(section: str, path: str | Path = "params.yaml") -> dict:
 
 
 def run_stage(main: Callable[[], None]) -> None:
-    """Run a stage's main; a user error is one line on stderr and exit code 2."""
+    """Run a stage's main; a user error is one line on stderr and exit code 2, anything else one line
+    and exit code 1 (``FLIGHTFUSE_DEBUG=1`` shows the traceback)."""
+    import os
+
     try:
         main()
     except FlightfuseError as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
+    except Exception as exc:
+        if os.environ.get("FLIGHTFUSE_DEBUG"):
+            raise
+        print(f"error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        sys.exit(1)

@@ -23,7 +23,14 @@ ATT_UNITS = {"t_ns": "ns", "roll": "rad", "pitch": "rad", "yaw": "rad", "bias_x"
 
 
 def load_noise(path: Path, imu_rate_hz: float) -> tuple[GyroNoise, str]:
-    doc = yaml.safe_load(Path(path).read_text()) or {}
+    if not Path(path).is_file():
+        raise FlightfuseError(f"{path}: no such noise file (run flightfuse allan, or pass a Kalibr imu.yaml)")
+    try:
+        doc = yaml.safe_load(Path(path).read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise FlightfuseError(f"{path}: not YAML ({exc.__class__.__name__})") from None
+    if not isinstance(doc, dict):
+        raise FlightfuseError(f"{path}: neither a flightfuse imu_noise.yaml nor a Kalibr imu.yaml")
     if "gyro" in doc and "filter" in doc["gyro"]:
         f = doc["gyro"]["filter"]
         rate = float(doc.get("rate_hz", imu_rate_hz))

@@ -27,8 +27,7 @@ import numpy as np
 
 def log_spaced_m(n_samples: int, count: int = 100, m_min: int = 1, max_fraction: float = 0.5) -> np.ndarray:
     """About ``count`` log-spaced averaging factors from ``m_min`` to a fraction of the usable length."""
-    m_max = max(int((n_samples - 1) * max_fraction / 2.0 * 2.0 // 2), m_min)
-    m_max = min(m_max, (n_samples - 1) // 2)
+    m_max = min(max(int((n_samples - 1) * max_fraction) // 2, m_min), (n_samples - 1) // 2)
     if m_max < m_min:
         return np.zeros(0, dtype=np.int64)
     m = np.unique(np.round(np.geomspace(m_min, m_max, count)).astype(np.int64))

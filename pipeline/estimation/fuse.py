@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.calib.static_segments import static_segments
 from pipeline.estimation.eskf import FilterConfig, GyroNoise, run_filter
-from pipeline.so3 import integrate_gyro, quat_from_matrix, quat_to_matrix
+from pipeline.so3 import integrate_gyro, quat_from_matrix
 
 
 @dataclass

@@ -49,7 +49,6 @@ class TopicChoice:
     camera_info: Connection | None = None
     truth: Connection | None = None
     tf_static: tuple[Connection, ...] = ()
-    truth_child_frame: str | None = None
 
 
 def _pick(conns: list[Connection], counts: dict[str, int], types: tuple[str, ...], wanted: str | None,

@@ -16,7 +16,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.so3 import matrix_to_rotvec
 
 
 @dataclass(frozen=True)
