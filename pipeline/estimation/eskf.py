@@ -101,21 +101,88 @@ def _jr(v):
 
 
 @numba.njit(cache=True)
-def _propagate(R, b, P, w0, w1, dt, q_ang, q_bias, clone_on):
-    """One step of length dt with rates w0 -> w1 (trapezoid): nominal and error covariance."""
-    w = 0.5 * (w0 + w1) - b
-    phi = w * dt
-    dR = _exp(phi)
-    R_new = R @ dR
-    F = np.eye(9)
-    F[0:3, 0:3] = dR.T
-    F[0:3, 3:6] = -_jr(phi) * dt
-    Qd = np.zeros((9, 9))
+def _mm3(A, B, out):
+    """out = A @ B for 3x3 arrays, without a BLAS call or an allocation."""
+    for r in range(3):
+        for c in range(3):
+            out[r, c] = A[r, 0] * B[0, c] + A[r, 1] * B[1, c] + A[r, 2] * B[2, c]
+
+
+@numba.njit(cache=True)
+def _exp_jr_into(v, dR, Jr):
+    """Rodrigues' exp and the right Jacobian of v, written into dR and Jr (no allocation)."""
+    th2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+    th = np.sqrt(th2)
+    if th < 1e-6:
+        a, bb, c = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0, 1.0 / 6.0
+    else:
+        a = np.sin(th) / th
+        bb = (1.0 - np.cos(th)) / th2
+        c = (th - np.sin(th)) / (th2 * th)
+    x, y, z = v[0], v[1], v[2]
+    K = ((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0))  # skew(v); K^2 = v v^T - th2 I
+    for r in range(3):
+        for col in range(3):
+            k2 = v[r] * v[col] - (th2 if r == col else 0.0)
+            eye = 1.0 if r == col else 0.0
+            dR[r, col] = eye + a * K[r][col] + bb * k2
+            Jr[r, col] = eye - bb * K[r][col] + c * k2
+
+
+@numba.njit(cache=True)
+def _propagate(R, b, P, w0, w1, dt, q_ang, q_bias, clone_on, S):
+    """One step of length dt with rates w0 -> w1 (trapezoid): nominal and error covariance, in place.
+
+    F = [[dR^T, -Jr dt, 0], [0, I, 0], [0, 0, I]] is applied block by block: only the attitude rows
+    change. ``S`` is scratch space (8, 3, 3) so that the loop allocates nothing.
+    """
+    phi = np.empty(3)
     for i in range(3):
-        Qd[i, i] = q_ang * dt
-        Qd[3 + i, 3 + i] = q_bias * dt
-    P_new = F @ P @ F.T + Qd  # the clone block (rows 6-8) is held by F's identity there
-    return R_new, P_new
+        phi[i] = (0.5 * (w0[i] + w1[i]) - b[i]) * dt
+    dR, Jr, A, Bm, M, Nn, T1, T2 = S[0], S[1], S[2], S[3], S[4], S[5], S[6], S[7]
+    _exp_jr_into(phi, dR, Jr)
+    _mm3(R, dR, T1)
+    for r in range(3):
+        for c in range(3):
+            R[r, c] = T1[r, c]
+            A[r, c] = dR[c, r]
+            Bm[r, c] = -Jr[r, c] * dt
+    # M = A Ptt + B Pbt ; N = A Ptb + B Pbb (Pbt = Ptb^T)
+    for r in range(3):
+        for c in range(3):
+            m = 0.0
+            nn = 0.0
+            for k in range(3):
+                m += A[r, k] * P[k, c] + Bm[r, k] * P[3 + k, c]
+                nn += A[r, k] * P[k, 3 + c] + Bm[r, k] * P[3 + k, 3 + c]
+            M[r, c] = m
+            Nn[r, c] = nn
+    if clone_on:
+        for r in range(3):
+            for c in range(3):
+                v = 0.0
+                for k in range(3):
+                    v += A[r, k] * P[k, 6 + c] + Bm[r, k] * P[3 + k, 6 + c]
+                T2[r, c] = v
+        for r in range(3):
+            for c in range(3):
+                P[r, 6 + c] = T2[r, c]
+                P[6 + c, r] = T2[r, c]
+    # P'tt = M A^T + N B^T ; P'tb = N
+    for r in range(3):
+        for c in range(3):
+            v = 0.0
+            for k in range(3):
+                v += M[r, k] * A[c, k] + Nn[r, k] * Bm[c, k]
+            T1[r, c] = v
+    for r in range(3):
+        for c in range(3):
+            P[r, c] = 0.5 * (T1[r, c] + T1[c, r])  # kept symmetric
+            P[r, 3 + c] = Nn[r, c]
+            P[3 + c, r] = Nn[r, c]
+        P[r, r] += q_ang * dt
+        P[3 + r, 3 + r] += q_bias * dt
+    return R, P
 
 
 @numba.njit(cache=True)
@@ -142,7 +209,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
     Rs = np.zeros((n, 3, 3))
     bs = np.zeros((n, 3))
     Ps = np.zeros((n, 6, 6))
-    R = R0.copy()
+    R = R0.copy()  # updated in place by _propagate
     b = b0.copy()
     P = np.zeros((9, 9))
     P[0:6, 0:6] = P0
@@ -156,6 +223,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
     rejected_run = 0
     acc_sum = np.zeros(3)
     acc_n = 0
+    S = np.zeros((8, 3, 3))
     Rs[0] = R
     bs[0] = b
     Ps[0] = P[0:6, 0:6]
@@ -180,7 +248,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
             if dt > 0:
                 wa = w_a + (w_b - w_a) * ((t_cur - ta) / span)
                 wb = w_a + (w_b - w_a) * ((t_evt - ta) / span)
-                R, P = _propagate(R, b, P, wa, wb, dt, q_ang, q_bias, clone_on)
+                R, P = _propagate(R, b, P, wa, wb, dt, q_ang, q_bias, clone_on, S)
             t_cur = t_evt
             if clone_on:
                 if flow_ok[j]:
@@ -216,7 +284,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
         dt = (tb - t_cur) * 1e-9
         if dt > 0:
             wa = w_a + (w_b - w_a) * ((t_cur - ta) / span)
-            R, P = _propagate(R, b, P, wa, w_b, dt, q_ang, q_bias, clone_on)
+            R, P = _propagate(R, b, P, wa, w_b, dt, q_ang, q_bias, clone_on, S)
         # Gravity from the accelerometer, when the body is close to unaccelerated.
         if use_accel:
             acc_sum += accel[k + 1]

@@ -1,0 +1,51 @@
+"""Filter speed: IMU samples per second of the error-state KF (numba), with and without flow.
+
+    python benchmarks/bench_fuse.py [FLIGHT_DIR]     (default: data/flights/flight, from make demo)
+The demo flight's IMU is repeated 10 times (30 min at 200 Hz) so that timings are not start-up.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from pipeline.estimation.eskf import FilterConfig, GyroNoise, run_filter
+
+
+def main() -> None:
+    flight = Path(sys.argv[1] if len(sys.argv) > 1 else "data/flights/flight")
+    imu = pq.read_table(flight / "imu.parquet").to_pandas()
+    t = imu["t_ns"].to_numpy()
+    g = imu[["gyro_x", "gyro_y", "gyro_z"]].to_numpy()
+    a = imu[["accel_x", "accel_y", "accel_z"]].to_numpy()
+    span = int(t[-1] - t[0]) + int(np.median(np.diff(t)))
+    T = np.concatenate([t + k * span for k in range(10)])
+    G, A = np.tile(g, (10, 1)), np.tile(a, (10, 1))
+    flow = None
+    if (flight / "flow.parquet").exists():
+        fl = pq.read_table(flight / "flow.parquet").to_pandas()
+        flow = {"t0_ns": np.concatenate([fl["t0_ns"].to_numpy() + k * span for k in range(10)]),
+                "t1_ns": np.concatenate([fl["t1_ns"].to_numpy() + k * span for k in range(10)]),
+                "rotvec": np.tile(fl[["rx", "ry", "rz"]].to_numpy(), (10, 1)),
+                "cov": np.tile(fl[[f"cov_{i}{j}" for i in "xyz" for j in "xyz"]].to_numpy().reshape(-1, 3, 3), (10, 1, 1)),
+                "ok": np.tile(fl["ok"].to_numpy(), 10)}
+    P0 = np.diag([1e-4] * 3 + [1e-8] * 3)
+    noise = GyroNoise(2e-4, 3e-6, 5e-5, 100.0)
+    run_filter(T[:2000], G[:2000], A[:2000], np.eye(3), np.zeros(3), P0, noise, FilterConfig(), flow)  # compile
+    print(f"{T.size} IMU samples")
+    for name, cfg in (("gyro only (propagation)", FilterConfig(use_accel=False, use_flow=False)),
+                      ("ahrs (gyro + accel)", FilterConfig(use_flow=False)), ("fused (gyro + accel + flow)", FilterConfig())):
+        best = 0.0
+        for _ in range(2):
+            t0 = time.perf_counter()
+            run_filter(T, G, A, np.eye(3), np.zeros(3), P0, noise, cfg, flow)
+            best = max(best, T.size / (time.perf_counter() - t0))
+        print(f"  {name:30s} {best / 1e6:6.2f} M samples/s")
+
+
+if __name__ == "__main__":
+    main()
