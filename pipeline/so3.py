@@ -92,6 +92,23 @@ def quat_to_euler_zyx(q: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True)
+def skew(v):
+    """[v]x: the matrix of the cross product with v."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+@numba.njit(cache=True)
+def rotvec_to_matrix(v):
+    """Rodrigues' formula for one rotation vector (numba; also callable from Python). The vectorised
+    ``quat_to_matrix(quat_from_rotvec(...))`` costs ~20 us a call through scipy, too much inside loops."""
+    th = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    K = skew(v)
+    if th < 1e-9:
+        return np.eye(3) + K + 0.5 * K @ K
+    return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / (th * th)) * (K @ K)
+
+
+@numba.njit(cache=True)
 def _integrate_coning(q0, omega, dt):
     n = omega.shape[0]
     out = np.empty((n, 4))

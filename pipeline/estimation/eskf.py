@@ -22,7 +22,10 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-GRAVITY = 9.80665
+from pipeline.constants import GRAVITY
+from pipeline.so3 import rotvec_to_matrix as _exp
+from pipeline.so3 import skew as _skew
+
 CHI2_3_999 = 16.266  # 99.9 % quantile of chi-square with 3 dof
 
 
@@ -63,20 +66,6 @@ class FilterConfig:
     # recover_bias_rad_s so that an unmodelled bias change can be re-acquired instead of locking out.
     recover_after: int = 10
     recover_bias_rad_s: float = np.radians(0.2)
-
-
-@numba.njit(cache=True)
-def _skew(v):
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-@numba.njit(cache=True)
-def _exp(v):
-    th = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-    K = _skew(v)
-    if th < 1e-9:
-        return np.eye(3) + K + 0.5 * K @ K
-    return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / (th * th)) * (K @ K)
 
 
 @numba.njit(cache=True)

@@ -24,6 +24,7 @@ from pipeline.sim.camera import (CameraMount, ExposureModel, FrameRenderer, Pinh
                                  misaligned_mount)
 from pipeline.sim.imu_model import ImuErrorStream, ImuModel, preset
 from pipeline.sim.logwriter import LogWriter, infer_format, open_log_writer
+from pipeline.constants import GRAVITY
 from pipeline.sim.trajectory import SurveyPlan, Trajectory, static_trajectory, survey_flight
 from pipeline.so3 import quat_from_matrix
 from pipeline.tables import write_json
@@ -307,7 +308,7 @@ def simulate(cfg: SimConfig, out_path: str | Path, fmt: str | None = None, compr
         "start_time_ns": start,
         "duration_s": cfg.duration_s,
         "conventions": {"units": "SI", "timestamps": "int64 ns", "world": "ENU", "body": "FLU (REP-103)",
-                        "quaternion": "w,x,y,z body->world", "gravity_m_s2": 9.80665, "earth_rotation": False},
+                        "quaternion": "w,x,y,z body->world", "gravity_m_s2": GRAVITY, "earth_rotation": False},
         "topics": {k: v for k, v in TOPICS.items()
                    if (k == "imu") or (k == "truth" and cfg.truth) or
                    (cfg.camera and k in ("camera_info", "tf_static")) or

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from pipeline.so3 import rotvec_to_matrix as _exp
+
 
 
 @dataclass(frozen=True)
@@ -27,15 +29,6 @@ class FlowRotation:
     residual_px: float
     method: str  # "homography" | "essential" | "none"
     u: np.ndarray | None = None  # t/d of the planar fit (camera frame at t1), for the next pair's prior
-
-
-def _exp(v: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula (inline: this runs ~30 times per frame pair inside the refinement)."""
-    th = float(np.sqrt(v @ v))
-    Kx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-    if th < 1e-8:
-        return np.eye(3) + Kx + 0.5 * Kx @ Kx
-    return np.eye(3) + (np.sin(th) / th) * Kx + ((1.0 - np.cos(th)) / th**2) * (Kx @ Kx)
 
 
 def _normal_from_angles(a: np.ndarray) -> np.ndarray:
