@@ -13,6 +13,7 @@ from rich.console import Console
 from rich.table import Table
 
 from pipeline.errors import FlightfuseError
+from pipeline.estimation.datasheets import DATASHEETS
 
 app = typer.Typer(
     name="flightfuse",
@@ -249,16 +250,37 @@ def flow(
   flightfuse fuse data/flights/flight --noise data/calib/imu_noise.yaml
 
   flightfuse fuse out/f --noise kalibr_imu.yaml
+
+  flightfuse fuse out/f --noise-from-datasheet bmi088
+
+  flightfuse fuse out/f --gyro-noise-density 2e-4 --gyro-random-walk 3e-6
+
+  flightfuse fuse out/f                 (noise from the flight's own motionless parts)
+
+Noise sources, first given wins: --noise, --noise-from-datasheet, explicit values, the flight's static
+segments. metrics.json names the one used and flags every value that was not measured.
 """)
 def fuse(
     flight: Annotated[Path, typer.Argument(help="A per-flight folder (imu.parquet; flow.parquet and truth.parquet if present).")],
-    noise: Annotated[Path, typer.Option(help="imu_noise.yaml from flightfuse allan, or a Kalibr imu.yaml.")],
+    noise: Annotated[Optional[Path], typer.Option(help="imu_noise.yaml from flightfuse allan, or a Kalibr imu.yaml (flat or imu0:).")] = None,
+    noise_from_datasheet: Annotated[Optional[str], typer.Option(help="A datasheet preset: " + ", ".join(sorted(DATASHEETS)) + ".")] = None,
+    gyro_noise_density: Annotated[Optional[float], typer.Option(help="Gyro white noise N \\[rad/s/sqrt(Hz)].")] = None,
+    gyro_random_walk: Annotated[Optional[float], typer.Option(help="Gyro rate random walk K \\[rad/s^2/sqrt(Hz)].")] = None,
+    gyro_bias_instability: Annotated[Optional[float], typer.Option(help="Gyro bias instability B \\[rad/s].")] = None,
 ) -> None:
     """Re-run the attitude estimators (gyro only, AHRS, fused with flow): attitude.parquet, metrics.json."""
     from stages.fuse import run_fuse
 
-    r = run_fuse(flight, noise)
-    out.print(f"noise    {r['noise_source']}")
+    values = {}
+    if gyro_noise_density is not None:
+        values = {"gyro_noise_density": gyro_noise_density, "gyro_random_walk": gyro_random_walk,
+                  "gyro_bias_instability": gyro_bias_instability}
+    elif gyro_random_walk is not None or gyro_bias_instability is not None:
+        raise FlightfuseError("explicit noise values need at least --gyro-noise-density")
+    r = run_fuse(flight, noise, datasheet=noise_from_datasheet, values=values)
+    out.print(f"noise    {r['noise']['source']}: {r['noise_source']}")
+    for f in r["noise"]["flags"] + r["noise"]["notes"]:
+        console.print(f"[yellow]noise:[/yellow] {f}", highlight=False)
     out.print(f"heading  from {r['initialisation']['heading']}; still start {r['initialisation']['static_start_s']:.1f} s")
     if r["estimators"]:
         table = Table(show_header=True, header_style="bold")

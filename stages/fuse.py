@@ -13,7 +13,7 @@ import yaml
 from scipy.spatial.transform import Rotation, Slerp
 
 from pipeline.errors import FlightfuseError
-from pipeline.estimation.eskf import GyroNoise
+from pipeline.estimation.noise import NoiseRequest, resolve
 from pipeline.estimation.fuse import estimate_all, metrics
 from pipeline.tables import write_json, write_table
 from stages.common import load_params, run_stage
@@ -22,30 +22,25 @@ ATT_UNITS = {"t_ns": "ns", "roll": "rad", "pitch": "rad", "yaw": "rad", "bias_x"
              "bias_z": "rad/s", "sigma_roll": "rad", "sigma_pitch": "rad", "sigma_yaw": "rad"}
 
 
-def load_noise(path: Path, imu_rate_hz: float) -> tuple[GyroNoise, str]:
-    if not Path(path).is_file():
-        raise FlightfuseError(f"{path}: no such noise file (run flightfuse allan, or pass a Kalibr imu.yaml)")
-    try:
-        doc = yaml.safe_load(Path(path).read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise FlightfuseError(f"{path}: not YAML ({exc.__class__.__name__})") from None
-    if not isinstance(doc, dict):
-        raise FlightfuseError(f"{path}: neither a flightfuse imu_noise.yaml nor a Kalibr imu.yaml")
-    if "gyro" in doc and "filter" in doc["gyro"]:
-        f = doc["gyro"]["filter"]
-        rate = float(doc.get("rate_hz", imu_rate_hz))
-        note = f"flightfuse imu_noise.yaml ({path})"
-        if abs(rate / imu_rate_hz - 1) > 0.05:
-            note += f"; calibrated at {rate:g} Hz, flight at {imu_rate_hz:g} Hz (densities are rate-independent)"
-        return GyroNoise(f["white"], f["rate_random_walk"], f["bias_instability"], f["correlation_time_s"]), note
-    cal = doc.get("imu0", doc)
-    if "gyroscope_noise_density" in cal:
-        return (GyroNoise(float(cal["gyroscope_noise_density"]), float(cal["gyroscope_random_walk"]), 0.0, 100.0),
-                f"Kalibr imu.yaml ({path})")
-    raise FlightfuseError(f"{path}: neither a flightfuse imu_noise.yaml nor a Kalibr imu.yaml")
+def noise_request(noise_file: Path | None = None, datasheet: str | None = None,
+                  values: dict | None = None) -> NoiseRequest:
+    """Read the noise file (if any) into a request; the model itself is resolved against the flight."""
+    document = None
+    if noise_file is not None:
+        path = Path(noise_file)
+        if not path.is_file():
+            raise FlightfuseError(f"{path}: no such noise file (run flightfuse allan, or pass a Kalibr imu.yaml)")
+        try:
+            document = (yaml.safe_load(path.read_text()) or {}, str(path))
+        except (yaml.YAMLError, UnicodeDecodeError) as exc:
+            raise FlightfuseError(f"{path}: not YAML ({exc.__class__.__name__})") from None
+    return NoiseRequest(document, datasheet, dict(values or {}))
 
 
-def run_fuse(flight: Path, noise_file: Path) -> dict:
+def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None = None,
+             values: dict | None = None) -> dict:
+    """Fuse one flight. The noise model comes from ``noise_file`` (flightfuse or Kalibr yaml), else the
+    named datasheet preset, else explicit values, else the flight's own static segments."""
     flight = Path(flight)
     if not (flight / "imu.parquet").exists():
         raise FlightfuseError(f"{flight}: no imu.parquet (run flightfuse ingest first)")
@@ -53,7 +48,9 @@ def run_fuse(flight: Path, noise_file: Path) -> dict:
     t = imu["t_ns"].to_numpy()
     g = imu[["gyro_x", "gyro_y", "gyro_z"]].to_numpy()
     a = imu[["accel_x", "accel_y", "accel_z"]].to_numpy()
-    noise, noise_source = load_noise(Path(noise_file), 1e9 / float(np.median(np.diff(t))))
+    request = noise_request(noise_file, datasheet, values)
+    model = resolve(request, t, g, a)
+    noise = model.gyro
     flow = None
     if (flight / "flow.parquet").exists():
         fl = pq.read_table(flight / "flow.parquet").to_pandas()
@@ -79,7 +76,8 @@ def run_fuse(flight: Path, noise_file: Path) -> dict:
     write_table(table, flight / "attitude.parquet", ATT_UNITS,
                 metadata={"frame": "quaternion w,x,y,z body(FLU)->world(ENU); sigmas are of the body-frame "
                                    "attitude error about each body axis"})
-    result = {"noise_source": noise_source, "initialisation": {"static_start_s": init.static_s,
+    rate = 1e9 / float(np.median(np.diff(t)))
+    result = {"noise_source": model.description, "noise": model.summary(rate), "initialisation": {"static_start_s": init.static_s,
                                                                "heading": init.heading_source, "notes": init.notes},
               "flow": None if flow is None else {"pairs": int(flow["ok"].size), "ok": int(flow["ok"].sum())},
               "filters": info, "estimators": {}}
@@ -104,7 +102,8 @@ def main() -> None:
     params = load_params("fuse")
     root = Path(params.get("root", "data/flights"))
     for name in params.get("flights", []):
-        r = run_fuse(root / name, Path(params["noise"]))
+        r = run_fuse(root / name, Path(params["noise"]) if params.get("noise") else None,
+                     datasheet=params.get("noise_datasheet"), values=params.get("noise_values"))
         rm = {k: round(v["rmse_deg"]["total"], 3) for k, v in r["estimators"].items()}
         print(f"fuse: {root / name}: total-angle RMSE [deg] {json.dumps(rm)}")
 

@@ -52,12 +52,22 @@ class Db3Scanner:
         except sqlite3.DatabaseError:
             return -1
 
-    def _rows(self, lo: int, hi: int) -> list[tuple[int, int, bytes]]:
-        return self._db.execute("SELECT topic_id, timestamp, data FROM messages WHERE id >= ? AND id < ? ORDER BY id",
-                                (lo, hi)).fetchall()
+    def _rows(self, lo: int, hi: int) -> list[tuple[int, list[tuple[int, bytes]]]]:
+        # One query per topic: rows of (timestamp, data) pairs cost the sqlite3 module noticeably less
+        # than (topic_id, timestamp, data) triples, and the topic id is then known for the whole list.
+        out = []
+        for tid in self._topic_ids:
+            rows = self._db.execute("SELECT timestamp, data FROM messages WHERE topic_id = ? AND id >= ? AND id < ? "
+                                    "ORDER BY id", (tid, lo, hi)).fetchall()
+            if rows:
+                out.append((tid, rows))
+        return out
 
     def batches(self, topic_ids: set[int] | None = None) -> Iterator[RawBatch]:
+        """Blocks of messages of ``topic_ids`` (default: every topic); within a block, grouped by topic
+        in write order."""
         rep = self.report
+        self._topic_ids = sorted(self.connections if topic_ids is None else topic_ids)
         max_id = self._max_id()
         damaged = max_id < 0
         if damaged:
@@ -80,7 +90,7 @@ class Db3Scanner:
                 if failures > 20 and max_id == 1 << 40:
                     break
             if rows:
-                yield self._to_batch(rows, topic_ids)
+                yield self._to_batch(rows)
             elif max_id == 1 << 40 and failures == 0:
                 break  # past the end of a damaged table whose size is unknown
             lo = hi
@@ -89,18 +99,18 @@ class Db3Scanner:
             rep.warn(f"the sqlite3 database is damaged; about {lost} rows could not be read")
 
     @staticmethod
-    def _to_batch(rows, topic_ids) -> RawBatch:
-        if topic_ids is not None:
-            rows = [r for r in rows if r[0] in topic_ids]
-        if not rows:
+    def _to_batch(groups) -> RawBatch:
+        n = sum(len(rows) for _, rows in groups)
+        if n == 0:
             empty = np.zeros(0, np.int64)
             return RawBatch(empty, empty, empty, empty, np.zeros(0, np.uint8))
-        ids, times, datas = zip(*rows)
-        lens = np.fromiter(map(len, datas), dtype=np.int64, count=len(datas))
-        starts = np.zeros(len(datas), dtype=np.int64)
+        conn = np.concatenate([np.full(len(rows), tid, np.int64) for tid, rows in groups])
+        times = np.fromiter((r[0] for _, rows in groups for r in rows), np.int64, count=n)
+        datas = [r[1] for _, rows in groups for r in rows]
+        lens = np.fromiter(map(len, datas), dtype=np.int64, count=n)
+        starts = np.zeros(n, dtype=np.int64)
         np.cumsum(lens[:-1], out=starts[1:])
-        buf = np.frombuffer(b"".join(datas), dtype=np.uint8)
-        return RawBatch(np.array(ids, dtype=np.int64), np.array(times, dtype=np.int64), starts, lens, buf)
+        return RawBatch(conn, times, starts, lens, np.frombuffer(b"".join(datas), dtype=np.uint8))
 
     def close(self) -> None:
         self._db.close()

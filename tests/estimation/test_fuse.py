@@ -74,3 +74,25 @@ def test_a_still_imu_stays_put_and_its_filter_is_consistent():
     tilt = np.degrees(np.arccos(np.clip(out.R[-1][2, 2], -1, 1)))
     assert tilt < 0.2
     np.testing.assert_allclose(out.bias[-1, :2], [1e-3, -2e-3], atol=3e-4)
+
+
+def test_the_same_flight_from_its_calibration_log_its_kalibr_yaml_and_its_own_still_start(fused, tmp_path):
+    """Noise from (a) a calibration log of the same IMU model, (b) the Kalibr yaml written from it,
+    (c) the flight's static segments: total-angle RMSE of ahrs and fused within 25 % (or 0.3 deg) of
+    each other, and each run names its source (the tolerance documented in the README)."""
+    from pipeline.sim.simulate import SimConfig
+    from stages.allan import run_allan
+
+    flight, _ = fused
+    simulate(SimConfig(kind="static", duration_s=600.0, seed=11, camera=False, truth=False), tmp_path / "static.mcap")
+    run_allan(tmp_path / "static.mcap", tmp_path / "calib")
+    runs = {"calibration": run_fuse(flight, tmp_path / "calib" / "imu_noise.yaml"),
+            "kalibr": run_fuse(flight, tmp_path / "calib" / "kalibr_imu.yaml"),
+            "static-segments": run_fuse(flight)}
+    for source, r in runs.items():
+        assert r["noise"]["source"] == source
+    assert json.loads((flight / "metrics.json").read_text())["noise"]["source"] == "static-segments"  # the last run
+    for est in ("ahrs", "fused"):
+        vals = [r["estimators"][est]["rmse_deg"]["total"] for r in runs.values()]
+        assert max(vals) - min(vals) <= max(0.25 * min(vals), 0.3), (est, vals)
+    assert runs["static-segments"]["noise"]["flags"]  # B and K were not measured: said so
