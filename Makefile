@@ -20,13 +20,10 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: install
-	$(BIN)/python -m stages.simulate
+	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc repro
 	$(BIN)/flightfuse inspect $(SAMPLE)/flight.mcap
-	$(BIN)/python -m stages.ingest
-	$(BIN)/python -m stages.allan
-	$(BIN)/python -m stages.flow
-	$(BIN)/python -m stages.fuse
-	@echo "sample logs and truth: $(SAMPLE)/; per-flight folders: data/flights/; IMU calibration: data/calib/ (allan.png); flow and fused attitude: data/flights/flight/ (flow.parquet, attitude.parquet, metrics.json)"
+	@echo "report: data/report/index.html (per flight: data/report/flight/report.html); metrics: data/metrics.json"
+	@echo "IMU calibration: data/calib/ (allan.png, imu_noise.yaml, kalibr_imu.yaml); logs and truth: $(SAMPLE)/"
 
 test: install
 	$(BIN)/python -m pytest -q
@@ -35,4 +32,4 @@ bench: install
 	$(BIN)/python benchmarks/run_all.py
 
 clean:
-	rm -rf $(VENV) $(SAMPLE)
+	rm -rf $(VENV) data/sample data/flights data/calib data/flow data/fuse data/report data/plots data/metrics.json dvc.lock .dvc/cache .dvc/tmp

@@ -1,5 +1,7 @@
-# The reproducible pipeline. Each stage is a thin module in stages/ with its params.yaml section
-# as a dependency; outputs are git-ignored and cached by DVC.
+# The reproducible pipeline. Each stage is a thin module in stages/ that processes every flight
+# listed in params.yaml into its own folder under the stage's output directory (persist: true keeps
+# the other flights' results, and a per-flight key skips flights whose inputs did not change).
+# Outputs are git-ignored and cached by DVC.
 stages:
   simulate:
     cmd: python -m stages.simulate
@@ -21,56 +23,73 @@ stages:
       - data/sample/static.mcap
       - data/sample/flight.mcap
     params:
+      - calibration
+      - flights
       - ingest
     outs:
-      - data/flights/static/imu.parquet
-      - data/flights/static/meta.json
-      - data/flights/flight/imu.parquet
-      - data/flights/flight/frames.parquet
-      - data/flights/flight/camera.yaml
-      - data/flights/flight/truth.parquet
-      - data/flights/flight/meta.json
+      - data/flights:
+          persist: true
   allan:
     cmd: python -m stages.allan
     deps:
       - stages/allan.py
       - pipeline/calib
-      - data/flights/static/imu.parquet
+      - data/flights
     params:
+      - calibration
       - allan
     outs:
-      - data/calib/static_segments.parquet
-      - data/calib/allan.parquet
-      - data/calib/imu_noise.yaml
-      - data/calib/kalibr_imu.yaml
-    plots:
-      - data/calib/allan.png
+      - data/calib:
+          persist: true
   flow:
     cmd: python -m stages.flow
     deps:
       - stages/flow.py
       - pipeline/vision
-      - data/flights/flight/frames.parquet
-      - data/flights/flight/camera.yaml
-      - data/flights/flight/imu.parquet
+      - data/flights
     params:
+      - flights
       - flow
     outs:
-      - data/flights/flight/flow.parquet
-    plots:
-      - data/flights/flight/flow_quality.png
+      - data/flow:
+          persist: true
   fuse:
     cmd: python -m stages.fuse
     deps:
       - stages/fuse.py
       - pipeline/estimation
-      - data/flights/flight/imu.parquet
-      - data/flights/flight/flow.parquet
-      - data/calib/imu_noise.yaml
+      - data/flights
+      - data/flow
+      - data/calib
     params:
+      - flights
       - fuse
     outs:
-      - data/flights/flight/attitude.parquet
+      - data/fuse:
+          persist: true
+  report:
+    cmd: python -m stages.report
+    deps:
+      - stages/report.py
+      - pipeline/report
+      - data/flights
+      - data/flow
+      - data/fuse
+      - data/calib
+    params:
+      - flights
+      - report
+    outs:
+      - data/report:
+          persist: true
     metrics:
-      - data/flights/flight/metrics.json:
+      - data/metrics.json:
+          cache: false
+    plots:
+      - data/plots/rmse.csv:
+          cache: false
+          template: bar_horizontal
+          x: rmse_total_deg
+          y: estimator
+      - data/plots/rmse.png:
           cache: false

@@ -1,5 +1,11 @@
-# Parameters of every DVC stage. A stage depends on its own section only, so changing one section
-# reruns that stage and what follows it.
+# Parameters of every DVC stage. A stage depends on its own section (and on `flights` /
+# `calibration`), so changing one section reruns that stage and what follows it; inside a stage,
+# flights whose inputs and parameters did not change are skipped (a per-flight key).
+calibration:              # the static calibration log (omit it: fuse uses the flight's own still parts)
+  name: static
+  log: data/sample/static.mcap
+flights:                  # name: log   (or name: {log, imu_topic, camera_topic, truth_topic, camchain})
+  flight: data/sample/flight.mcap
 simulate:
   out_dir: data/sample
   static:                 # calibration log: motionless, level IMU
@@ -15,21 +21,28 @@ simulate:
     fps: 20
     image_format: jpeg
 ingest:
-  root: data/flights
-  logs:                   # name: log (or name: {log, imu_topic, camera_topic, truth_topic, camchain})
-    static: data/sample/static.mcap
-    flight: data/sample/flight.mcap
+  output: data/flights
 allan:
-  input: data/flights/static      # the calibration log's per-flight folder
+  input: data/flights             # the calibration log's per-flight folder is input/calibration.name
   output: data/calib
   taus: 100
   min_segment_s: 10
   min_static_s: 60
 flow:
-  root: data/flights
-  flights: [flight]
+  input: data/flights
+  output: data/flow
   time_offset: auto               # auto | camchain | seconds (Kalibr timeshift_cam_imu)
 fuse:
-  root: data/flights
-  flights: [flight]
-  noise: data/calib/imu_noise.yaml
+  input: data/flights
+  flow: data/flow
+  output: data/fuse
+  noise: data/calib/imu_noise.yaml  # or a Kalibr imu.yaml; or noise_datasheet: bmi088; or
+                                    # noise_values: {gyro_noise_density: 2.0e-4}; none: static segments
+report:
+  input: data/flights
+  flow: data/flow
+  fuse: data/fuse
+  calib: data/calib
+  output: data/report
+  metrics: data/metrics.json
+  plots: data/plots

@@ -271,12 +271,7 @@ def fuse(
     """Re-run the attitude estimators (gyro only, AHRS, fused with flow): attitude.parquet, metrics.json."""
     from stages.fuse import run_fuse
 
-    values = {}
-    if gyro_noise_density is not None:
-        values = {"gyro_noise_density": gyro_noise_density, "gyro_random_walk": gyro_random_walk,
-                  "gyro_bias_instability": gyro_bias_instability}
-    elif gyro_random_walk is not None or gyro_bias_instability is not None:
-        raise FlightfuseError("explicit noise values need at least --gyro-noise-density")
+    values = _noise_values(gyro_noise_density, gyro_random_walk, gyro_bias_instability)
     r = run_fuse(flight, noise, datasheet=noise_from_datasheet, values=values)
     out.print(f"noise    {r['noise']['source']}: {r['noise_source']}")
     for f in r["noise"]["flags"] + r["noise"]["notes"]:
@@ -296,6 +291,150 @@ def fuse(
     for n in r.get("notes", []):
         console.print(f"[yellow]note:[/yellow] {n}", highlight=False)
     out.print(f"wrote    {flight}/attitude.parquet, metrics.json")
+
+
+def _noise_values(gyro_noise_density, gyro_random_walk, gyro_bias_instability) -> dict:
+    if gyro_noise_density is not None:
+        return {"gyro_noise_density": gyro_noise_density, "gyro_random_walk": gyro_random_walk,
+                "gyro_bias_instability": gyro_bias_instability}
+    if gyro_random_walk is not None or gyro_bias_instability is not None:
+        raise FlightfuseError("explicit noise values need at least --gyro-noise-density")
+    return {}
+
+
+def _metrics_table(rows: list[dict]) -> Table:
+    ests = [c.removeprefix("rmse_total_") for c in dict.fromkeys(k for r in rows for k in r if k.startswith("rmse_total_"))]
+    table = Table(show_header=True, header_style="bold")
+    table.add_column("flight", justify="left")
+    for e in ests:
+        table.add_column(f"{e} \\[deg]", justify="right")
+    table.add_column("noise", justify="left")
+    for r in rows:
+        table.add_row(r["flight"], *[("-" if r.get(f"rmse_total_{e}") is None else f"{r[f'rmse_total_{e}']:.3f}") for e in ests],
+                      str(r.get("noise_source")))
+    return table
+
+
+@app.command(epilog="""[b]Examples[/b]
+
+  flightfuse run data/sample/flight.mcap -o out/flight --calibration data/sample/static.mcap
+
+  flightfuse run flight.bag -o out/f --noise kalibr_imu.yaml
+
+  flightfuse run flight.bag -o out/f                 (noise from the flight's own still parts)
+
+Writes every stage's files into OUT: imu.parquet, frames.parquet, camera.yaml, truth.parquet,
+meta.json, flow.parquet, attitude.parquet, metrics.json, report.html (+ PNGs), trajectory.tum,
+attitude.mcap; with --calibration also calib/ (allan.png, imu_noise.yaml, kalibr_imu.yaml).
+""")
+def run(
+    log: Annotated[Path, typer.Argument(help="A flight log (.mcap, .bag, ROS 2 bag directory, .db3).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Folder for every output of this flight.")],
+    calibration: Annotated[Optional[Path], typer.Option(help="A static calibration log: Allan-calibrate it first and use its noise model.")] = None,
+    noise: Annotated[Optional[Path], typer.Option(help="imu_noise.yaml or a Kalibr imu.yaml.")] = None,
+    noise_from_datasheet: Annotated[Optional[str], typer.Option(help="A datasheet preset: " + ", ".join(sorted(DATASHEETS)) + ".")] = None,
+    gyro_noise_density: Annotated[Optional[float], typer.Option(help="Gyro white noise N \\[rad/s/sqrt(Hz)].")] = None,
+    gyro_random_walk: Annotated[Optional[float], typer.Option(help="Gyro rate random walk K \\[rad/s^2/sqrt(Hz)].")] = None,
+    gyro_bias_instability: Annotated[Optional[float], typer.Option(help="Gyro bias instability B \\[rad/s].")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress output.")] = False,
+) -> None:
+    """All stages for one flight: ingest, (calibration,) flow, fuse, report."""
+    from stages.flight import calibrate_log, process_flight
+
+    if calibration is not None and noise is not None:
+        raise FlightfuseError("give --calibration or --noise, not both")
+    values = _noise_values(gyro_noise_density, gyro_random_walk, gyro_bias_instability)
+    calib_dir = None
+    if calibration is not None:
+        if not quiet:
+            console.print(f"calibrating {calibration} (Allan variance)", highlight=False)
+        calib_dir = output / "calib"
+        noise = calibrate_log(calibration, calib_dir)
+    say = (lambda stage: None) if quiet else (lambda stage: console.print(f"{stage} ...", highlight=False))
+    row = process_flight(log, output, noise, noise_from_datasheet, values, calib_dir=calib_dir, progress=say)
+    if not quiet:
+        out.print(_metrics_table([row]))
+        out.print(f"report   {output}/report.html")
+        out.print("seconds  " + ", ".join(f"{k.removesuffix('_s')} {row[k]:.1f}" for k in ("ingest_s", "flow_s", "fuse_s", "report_s") if k in row))
+
+
+@app.command(epilog="""[b]Examples[/b]
+
+  flightfuse batch logs/*.mcap -o out --calibration static.mcap
+
+  flightfuse batch logs/*.bag -o out --noise imu_noise.yaml --executor dask://scheduler:8786
+
+  DASK_SCHEDULER_ADDRESS=tcp://10.0.0.5:8786 flightfuse batch logs/*.mcap -o out
+
+Each flight goes to OUT/NAME/ (NAME: the log's file name without its suffix); OUT/summary.parquet,
+OUT/index.html and a printed table hold every flight's metrics. A failed flight is reported and the
+others complete. Exit code 0: all flights done; 3: some failed; 2: bad arguments.
+""")
+def batch(
+    logs: Annotated[list[Path], typer.Argument(help="Flight logs.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Root folder: one sub-folder per flight.")],
+    calibration: Annotated[Optional[Path], typer.Option(help="A static calibration log shared by all flights.")] = None,
+    noise: Annotated[Optional[Path], typer.Option(help="imu_noise.yaml or a Kalibr imu.yaml shared by all flights.")] = None,
+    noise_from_datasheet: Annotated[Optional[str], typer.Option(help="A datasheet preset.")] = None,
+    executor: Annotated[Optional[str], typer.Option(help="local (process pool, default) | dask (local cluster) | dask://HOST:PORT.")] = None,
+    workers: Annotated[Optional[int], typer.Option(help="Worker processes (default: one per core).")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress output.")] = False,
+) -> None:
+    """Many flights in parallel (process pool or Dask), then a summary table and a batch report."""
+    from concurrent.futures import as_completed
+
+    from pipeline.executor import describe
+    from pipeline.executor import executor as make_executor
+    from stages.flight import calibrate_log, process_flight
+    from stages.report import write_batch_report
+
+    if calibration is not None and noise is not None:
+        raise FlightfuseError("give --calibration or --noise, not both")
+    names = [p.name.split(".")[0] or p.name for p in logs]
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise FlightfuseError(f"several logs would share an output folder: {', '.join(dupes)} (rename them)")
+    calib_dir = None
+    if calibration is not None:
+        calib_dir = output / "calib"
+        noise = calibrate_log(calibration, calib_dir)
+    rows, failures = [], []
+    with make_executor(executor, workers) as pool, _progress(quiet, f"{len(logs)} flights on {describe(executor)}") as bar:
+        futures = {pool.submit(process_flight, str(log), str(output / name), str(noise) if noise else None,
+                               noise_from_datasheet, None, "auto", str(calib_dir) if calib_dir else None): name
+                   for log, name in zip(logs, names)}
+        for i, fut in enumerate(as_completed(futures), 1):
+            name = futures[fut]
+            try:
+                rows.append(fut.result())
+            except Exception as exc:  # a failed flight is reported; the others go on
+                msg = str(exc) if isinstance(exc, FlightfuseError) else f"{type(exc).__name__}: {exc}"
+                failures.append((name, msg))
+                console.print(f"[red]failed:[/red] {name}: {msg}", highlight=False, soft_wrap=True)
+            bar(i / len(futures))
+    rows.sort(key=lambda r: r["flight"])
+    write_batch_report(output, rows, failures)
+    if not quiet:
+        out.print(_metrics_table(rows))
+    out.print(f"{len(rows)} of {len(logs)} flight(s) done, {len(failures)} failed; summary {output}/summary.parquet, "
+              f"report {output}/index.html")
+    if failures:
+        raise typer.Exit(3)
+
+
+@app.command(epilog="""[b]Example[/b]
+
+  flightfuse report out/flight
+""")
+def report(
+    flight: Annotated[Path, typer.Argument(help="A folder with attitude.parquet and metrics.json (and the flight's files).")],
+    calib: Annotated[Optional[Path], typer.Option(help="A calibration folder whose allan.png goes into the report.")] = None,
+) -> None:
+    """(Re)draw the report of a flight from its saved results: report.html, PNGs, TUM and MCAP exports."""
+    from stages.report import run_report
+
+    run_report(flight, calib_dir=calib)
+    out.print(f"wrote    {flight}/report.html, attitude.png, error.png, bias.png, trajectory.tum, attitude.mcap")
 
 
 class _progress:

@@ -151,3 +151,15 @@ def integrate_gyro(q0: np.ndarray, t_ns: np.ndarray, gyro: np.ndarray) -> np.nda
     dt = np.diff(t_ns).astype(np.float64) * 1e-9
     dt = np.append(dt, 0.0)
     return _integrate_coning(np.asarray(q0, dtype=np.float64), np.ascontiguousarray(gyro, dtype=np.float64), dt)
+
+
+def interpolate_quaternions(t_ref_ns: np.ndarray, q_ref: np.ndarray, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Slerp of (w,x,y,z) quaternions sampled at ``t_ref_ns`` onto ``t_ns``; returns (mask, q) for the
+    samples of ``t_ns`` inside the reference span (no extrapolation)."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    t_ref_ns = np.asarray(t_ref_ns, dtype=np.int64)
+    t_ns = np.asarray(t_ns, dtype=np.int64)
+    mask = (t_ns >= t_ref_ns[0]) & (t_ns <= t_ref_ns[-1])
+    slerp = Slerp((t_ref_ns - t_ref_ns[0]) * 1e-9, Rotation.from_quat(q_ref, scalar_first=True))
+    return mask, slerp((t_ns[mask] - t_ref_ns[0]) * 1e-9).as_quat(scalar_first=True)

@@ -20,7 +20,7 @@ from pipeline.calib.outputs import ALLAN_UNITS, allan_table, imu_noise_doc, kali
 from pipeline.errors import FlightfuseError
 from pipeline.report.allan_plot import plot_allan
 from pipeline.tables import write_table, write_yaml
-from stages.common import load_params, run_stage
+from stages.common import file_digest, flight_key, is_current, load_params, run_stage, write_key
 
 
 def load_imu(flight_dir: Path):
@@ -83,14 +83,28 @@ def run_allan(source: Path, out_dir: Path, taus: int = 100, min_segment_s: float
             shutil.rmtree(tmp_ingest, ignore_errors=True)
 
 
+ALLAN_CODE = ("stages/allan.py", "pipeline/calib", "pipeline/report/allan_plot.py")
+
+
 def main() -> None:
     params = load_params("allan")
-    noise = run_allan(Path(params["input"]), Path(params["output"]), taus=int(params.get("taus", 100)),
+    cal = load_params("calibration", default=None)
+    if not cal:
+        print("allan: no calibration log in params.yaml: nothing to do (fuse falls back to its own noise source)")
+        return
+    source = Path(params.get("input", "data/flights")) / cal.get("name", "static")
+    out = Path(params["output"])
+    key = flight_key("allan", {n: file_digest(source / n) for n in ("imu.parquet",)}, params, ALLAN_CODE)
+    if is_current(out, "allan", key):
+        print(f"allan: {source} unchanged, skipped")
+        return
+    noise = run_allan(source, out, taus=int(params.get("taus", 100)),
                       min_segment_s=float(params.get("min_segment_s", 10.0)),
                       min_static_s=float(params.get("min_static_s", 60.0)))
+    write_key(out, "allan", key)
     g, a = noise["gyro"]["filter"], noise["accel"]["filter"]
     print(f"allan: {noise['static_seconds']:.0f} s static in {noise['segments']} segment(s); gyro N={g['white']:.3g} "
-          f"B={g['bias_instability']:.3g}; accel N={a['white']:.3g} B={a['bias_instability']:.3g} -> {params['output']}/")
+          f"B={g['bias_instability']:.3g}; accel N={a['white']:.3g} B={a['bias_instability']:.3g} -> {out}/")
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ from pipeline.tables import atomic_path, write_table
 from pipeline.vision.decode import to_gray
 from pipeline.vision.flow import CameraModel, FlowConfig, compute_flow
 from pipeline.vision.gyro_prior import GyroAttitude, TiltPrior, initial_tilt, static_bias
-from stages.common import load_params, run_stage
+from stages.common import file_digest, flight_key, is_current, load_params, prune, run_flights, run_stage, write_key
 
 FLOW_UNITS = {"t0_ns": "ns", "t1_ns": "ns", "rx": "rad", "ry": "rad", "rz": "rad", "residual_px": "px",
               "gyro_disagreement_deg": "deg", **{f"cov_{a}{b}": "rad^2" for a in "xyz" for b in "xyz"}}
@@ -37,8 +37,10 @@ def iter_frames(path: Path, undecodable: list[int]):
             yield int(c["t_ns"][i]), img
 
 
-def run_flow(flight: Path, time_offset: str | float = "auto", progress=None) -> dict:
+def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out_dir: Path | None = None) -> dict:
+    """Flow of one per-flight folder; outputs go to ``out_dir`` (default: the flight folder)."""
     flight = Path(flight)
+    out = Path(out_dir) if out_dir is not None else flight
     for name in ("frames.parquet", "camera.yaml", "imu.parquet"):
         if not (flight / name).exists():
             raise FlightfuseError(f"{flight}: no {name} (ingest a log with a camera topic first)")
@@ -86,19 +88,43 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None) -> 
         "undecodable_frames": len(undecodable),
         "frame": "body FLU; rotation vector of R_b0b1 (body at t1 relative to body at t0); times on the IMU clock",
     }
-    write_table(pa.table(cols), flight / "flow.parquet", FLOW_UNITS, metadata=summary)
-    with atomic_path(flight / "flow_quality.png", suffix=".png") as tmp:
-        plot_flow_quality(pq.read_table(flight / "flow.parquet").to_pandas(), tmp)
+    write_table(pa.table(cols), out / "flow.parquet", FLOW_UNITS, metadata=summary)
+    with atomic_path(out / "flow_quality.png", suffix=".png") as tmp:
+        plot_flow_quality(pq.read_table(out / "flow.parquet").to_pandas(), tmp)
     return summary
+
+
+FLOW_CODE = ("stages/flow.py", "pipeline/vision", "pipeline/estimation", "pipeline/so3.py", "pipeline/report/flow_plot.py")
+
+
+def flow_inputs(flight: Path) -> dict:
+    # frames.parquet can be gigabytes: its content is pinned by meta.json (source hash, counts).
+    return {n: file_digest(flight / n) for n in ("meta.json", "camera.yaml", "imu.parquet")}
 
 
 def main() -> None:
     params = load_params("flow")
-    root = Path(params.get("root", "data/flights"))
-    for name in params.get("flights", []):
-        s = run_flow(root / name, params.get("time_offset", "auto"))
-        print(f"flow: {root / name}: {s['ok']} of {s['pairs']} pairs ok; camera-IMU offset {s['time_offset_s'] * 1e3:.1f} ms "
-              f"({s['time_offset_source']})")
+    flights = sorted(load_params("flights"))
+    src, dst = Path(params.get("input", "data/flights")), Path(params.get("output", "data/flow"))
+    prune(dst, "flow", set(flights))
+
+    def one(name: str) -> str | None:
+        flight, out = src / name, dst / name
+        key = flight_key("flow", flow_inputs(flight), params, FLOW_CODE)
+        if is_current(out, "flow", key):
+            return None
+        if not (flight / "frames.parquet").exists():
+            for stale in ("flow.parquet", "flow_quality.png"):
+                (out / stale).unlink(missing_ok=True)
+            line = f"{name}: no camera frames, no flow"
+        else:
+            s = run_flow(flight, params.get("time_offset", "auto"), out_dir=out)
+            line = (f"{name}: {s['ok']} of {s['pairs']} pairs ok; camera-IMU offset {s['time_offset_s'] * 1e3:.1f} ms "
+                    f"({s['time_offset_source']}) -> {out}/")
+        write_key(out, "flow", key)
+        return line
+
+    run_flights("flow", flights, one)
 
 
 if __name__ == "__main__":

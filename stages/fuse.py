@@ -10,13 +10,14 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import yaml
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from pipeline.errors import FlightfuseError
 from pipeline.estimation.noise import NoiseRequest, resolve
 from pipeline.estimation.fuse import estimate_all, metrics
+from pipeline.so3 import interpolate_quaternions
 from pipeline.tables import write_json, write_table
-from stages.common import load_params, run_stage
+from stages.common import file_digest, flight_key, is_current, load_params, prune, run_flights, run_stage, write_key
 
 ATT_UNITS = {"t_ns": "ns", "roll": "rad", "pitch": "rad", "yaw": "rad", "bias_x": "rad/s", "bias_y": "rad/s",
              "bias_z": "rad/s", "sigma_roll": "rad", "sigma_pitch": "rad", "sigma_yaw": "rad"}
@@ -38,10 +39,12 @@ def noise_request(noise_file: Path | None = None, datasheet: str | None = None,
 
 
 def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None = None,
-             values: dict | None = None) -> dict:
+             values: dict | None = None, flow_dir: Path | None = None, out_dir: Path | None = None) -> dict:
     """Fuse one flight. The noise model comes from ``noise_file`` (flightfuse or Kalibr yaml), else the
     named datasheet preset, else explicit values, else the flight's own static segments."""
     flight = Path(flight)
+    flow_dir = Path(flow_dir) if flow_dir is not None else flight
+    out = Path(out_dir) if out_dir is not None else flight
     if not (flight / "imu.parquet").exists():
         raise FlightfuseError(f"{flight}: no imu.parquet (run flightfuse ingest first)")
     imu = pq.read_table(flight / "imu.parquet").to_pandas()
@@ -52,8 +55,8 @@ def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None
     model = resolve(request, t, g, a)
     noise = model.gyro
     flow = None
-    if (flight / "flow.parquet").exists():
-        fl = pq.read_table(flight / "flow.parquet").to_pandas()
+    if (flow_dir / "flow.parquet").exists():
+        fl = pq.read_table(flow_dir / "flow.parquet").to_pandas()
         flow = {"t0_ns": fl["t0_ns"].to_numpy(), "t1_ns": fl["t1_ns"].to_numpy(),
                 "rotvec": fl[["rx", "ry", "rz"]].to_numpy(),
                 "cov": fl[[f"cov_{i}{j}" for i in "xyz" for j in "xyz"]].to_numpy().reshape(-1, 3, 3),
@@ -73,7 +76,7 @@ def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None
         for k, v in part.items():
             cols.setdefault(k, []).append(v)
     table = pa.table({k: np.concatenate(v) for k, v in cols.items()})
-    write_table(table, flight / "attitude.parquet", ATT_UNITS,
+    write_table(table, out / "attitude.parquet", ATT_UNITS,
                 metadata={"frame": "quaternion w,x,y,z body(FLU)->world(ENU); sigmas are of the body-frame "
                                    "attitude error about each body axis"})
     rate = 1e9 / float(np.median(np.diff(t)))
@@ -84,28 +87,42 @@ def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None
     if flow is None:
         result["notes"] = ["no flow.parquet: only imu_only and ahrs were run"]
     if truth is not None:
-        tt = truth["t_ns"].to_numpy()
-        slerp = Slerp((tt - tt[0]) * 1e-9, Rotation.from_quat(truth[["qw", "qx", "qy", "qz"]].to_numpy(), scalar_first=True))
-        m = (t >= tt[0]) & (t <= tt[-1])
-        q_true = slerp((t[m] - tt[0]) * 1e-9).as_quat(scalar_first=True)
+        m, q_true = interpolate_quaternions(truth["t_ns"].to_numpy(), truth[["qw", "qx", "qy", "qz"]].to_numpy(), t)
         for name, (q, _, _, P) in est.items():
             result["estimators"][name] = metrics(t[m], q[m], q_true, P[m] if P is not None else None)
         result["truth"] = "truth.parquet"
     else:
         result["truth"] = None
         result["notes"] = result.get("notes", []) + ["no ground truth: no error metrics; compare the estimators"]
-    write_json(result, flight / "metrics.json")
+    write_json(result, out / "metrics.json")
     return result
+
+
+FUSE_CODE = ("stages/fuse.py", "pipeline/estimation", "pipeline/calib", "pipeline/so3.py")
 
 
 def main() -> None:
     params = load_params("fuse")
-    root = Path(params.get("root", "data/flights"))
-    for name in params.get("flights", []):
-        r = run_fuse(root / name, Path(params["noise"]) if params.get("noise") else None,
-                     datasheet=params.get("noise_datasheet"), values=params.get("noise_values"))
+    flights = sorted(load_params("flights"))
+    src, flow_root = Path(params.get("input", "data/flights")), Path(params.get("flow", "data/flow"))
+    dst = Path(params.get("output", "data/fuse"))
+    noise = Path(params["noise"]) if params.get("noise") else None
+    prune(dst, "fuse", set(flights))
+
+    def one(name: str) -> str | None:
+        flight, flow_dir, out = src / name, flow_root / name, dst / name
+        inputs = {n: file_digest(flight / n) for n in ("imu.parquet", "truth.parquet")}
+        inputs |= {"flow.parquet": file_digest(flow_dir / "flow.parquet"), "noise": file_digest(noise) if noise else None}
+        key = flight_key("fuse", inputs, params, FUSE_CODE)
+        if is_current(out, "fuse", key):
+            return None
+        r = run_fuse(flight, noise, datasheet=params.get("noise_datasheet"), values=params.get("noise_values"),
+                     flow_dir=flow_dir, out_dir=out)
+        write_key(out, "fuse", key)
         rm = {k: round(v["rmse_deg"]["total"], 3) for k, v in r["estimators"].items()}
-        print(f"fuse: {root / name}: total-angle RMSE [deg] {json.dumps(rm)}")
+        return f"{name}: total-angle RMSE [deg] {json.dumps(rm)} -> {out}/"
+
+    run_flights("fuse", flights, one)
 
 
 if __name__ == "__main__":
