@@ -464,7 +464,9 @@ class _progress:
 def main() -> None:
     """Console entry point: user errors become one line on stderr and a non-zero exit code."""
     try:
-        app(standalone_mode=False)
+        rc = app(standalone_mode=False)  # click returns the code of a typer.Exit in this mode
+        if isinstance(rc, int) and rc:
+            sys.exit(rc)
     except FlightfuseError as exc:
         console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
         sys.exit(2)

@@ -37,8 +37,11 @@ def executor(spec: str | None = None, workers: int | None = None) -> Iterator[Ex
     except ImportError:  # pragma: no cover - distributed is a dependency
         raise ConfigError("the Dask executor needs the 'distributed' package") from None
     if spec in ("dask", "dask://local"):
+        import logging
+
+        # A failed flight is reported by the caller in one line; the workers' own tracebacks are noise.
         cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
-                               dashboard_address=None)
+                               dashboard_address=None, silence_logs=logging.CRITICAL)
         client = Client(cluster)
     else:
         address = spec.removeprefix("dask://")

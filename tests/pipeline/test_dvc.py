@@ -1,0 +1,86 @@
+"""`dvc repro` on a copy of the repository: runs offline end to end, a second run does nothing,
+a fuse parameter reruns fuse and report only, and a new flight is the only one processed."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[2]
+SMALL = {
+    "static": {"file": "static.mcap", "duration_s": 240, "seed": 2, "imu_preset": "consumer"},
+    "flight": {"file": "flight.mcap", "duration_s": 60, "seed": 1, "imu_preset": "consumer", "fps": 5,
+               "texture_px": 1024, "image_format": "jpeg",
+               "plan": {"static_start_s": 8.0, "static_end_s": 4.0, "altitude_m": 12.0, "climb_rate_m_s": 3.0,
+                        "leg_length_m": 30.0, "leg_spacing_m": 10.0, "turn_sigma_s": 0.8}},
+}
+
+
+def dvc(cwd: Path, *args: str) -> subprocess.CompletedProcess:
+    env = dict(os.environ, DVC_NO_ANALYTICS="1", PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}")
+    exe = shutil.which("dvc", path=env["PATH"])
+    res = subprocess.run([exe, *args], cwd=cwd, capture_output=True, text=True, env=env, timeout=600)
+    assert res.returncode == 0, res.stdout + res.stderr
+    return res
+
+
+def ran(res: subprocess.CompletedProcess) -> set[str]:
+    return {line.split("'")[1] for line in res.stdout.splitlines() if line.startswith("Running stage '")}
+
+
+@pytest.fixture(scope="module")
+def repo(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("dvcrepo")
+    for name in ("pipeline", "stages"):
+        shutil.copytree(REPO / name, root / name, ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("dvc.yaml", ".dvcignore", ".gitignore"):
+        shutil.copy(REPO / name, root / name)
+    (root / ".dvc").mkdir()
+    shutil.copy(REPO / ".dvc" / "config", root / ".dvc" / "config")
+    shutil.copy(REPO / ".dvc" / ".gitignore", root / ".dvc" / ".gitignore")
+    params = yaml.safe_load((REPO / "params.yaml").read_text())
+    params["simulate"].update(SMALL)
+    (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    subprocess.run(["git", "init", "-q"], cwd=root, check=True)
+    return root
+
+
+def test_repro_runs_every_stage_then_nothing(repo):
+    first = dvc(repo, "repro")
+    assert ran(first) == {"simulate", "ingest", "allan", "flow", "fuse", "report"}
+    assert (repo / "data/report/flight/report.html").exists() and (repo / "data/report/index.html").exists()
+    assert (repo / "data/metrics.json").exists() and (repo / "data/plots/rmse.csv").exists()
+    second = dvc(repo, "repro")
+    assert ran(second) == set() and "up to date" in second.stdout
+    shown = dvc(repo, "metrics", "show")
+    assert "rmse_total_fused" in shown.stdout
+
+
+def test_a_fuse_parameter_reruns_fuse_and_report_only(repo):
+    params = yaml.safe_load((repo / "params.yaml").read_text())
+    params["fuse"]["noise"] = None
+    params["fuse"]["noise_datasheet"] = "bmi088"
+    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    res = dvc(repo, "repro")
+    assert ran(res) == {"fuse", "report"}
+    assert '"noise_source": "datasheet"' in (repo / "data/metrics.json").read_text()
+
+
+def test_a_new_flight_is_the_only_one_processed(repo):
+    shutil.copy(repo / "data/sample/flight.mcap", repo / "data/sample/second.mcap")
+    params = yaml.safe_load((repo / "params.yaml").read_text())
+    params["flights"]["second"] = "data/sample/second.mcap"
+    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    res = dvc(repo, "repro")
+    assert {"ingest", "flow", "fuse", "report"} <= ran(res)
+    out = res.stdout
+    assert "ingest: 2 flight(s) unchanged, skipped" in out  # the calibration log and the first flight
+    assert "flow: 1 flight(s) unchanged, skipped" in out and "fuse: 1 flight(s) unchanged, skipped" in out
+    assert "allan: data/flights/static unchanged, skipped" in out
+    assert (repo / "data/report/second/report.html").exists()
