@@ -50,8 +50,10 @@ def initialise(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, truth_q0: 
     return Initial(R0, bias, static_s, heading, notes)
 
 
-def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q0=None) -> tuple[dict, Initial, dict]:
-    """All estimators over one record: {name: (q (n,4), bias (n,3), sigma_rpy (n,3) or None)}."""
+def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q0=None,
+                 peers: bool = True) -> tuple[dict, Initial, dict]:
+    """All estimators over one record: {name: (q (n,4), bias (n,3), sigma_rpy (n,3) or None, P_att or None)};
+    with ``peers`` also VQF and imufusion where installed."""
     init = initialise(t_ns, gyro, accel, truth_q0)
     out = {}
     q_imu = integrate_gyro(quat_from_matrix(init.R0), t_ns, gyro - init.bias)
@@ -67,6 +69,15 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
         out[name] = (quat_from_matrix(res.R), res.bias, sig, res.P[:, 0:3, 0:3])
         info[name] = {"flow_used": res.flow_used, "flow_rejected": res.flow_rejected, "accel_used": res.accel_used}
     out["imu_only"] = out["imu_only"] + (None,)
+    if peers:
+        from pipeline.estimation.peers import run_imufusion, run_vqf
+
+        rate = 1e9 / float(np.median(np.diff(t_ns)))
+        k = min(int(init.static_s * rate), t_ns.size - 1)
+        for name, fn in (("vqf", run_vqf), ("imufusion", run_imufusion)):
+            res = fn(t_ns, gyro, accel, init.bias, init.R0, k)
+            if res is not None:
+                out[name] = (res[0], res[1], None, None)
     return out, init, info
 
 

@@ -41,7 +41,8 @@ def fused(tmp_path_factory):
 def test_flow_fusion_beats_gyro_integration_under_an_unknown_bias(fused):
     _, r = fused
     total = {k: v["rmse_deg"]["total"] for k, v in r["estimators"].items()}
-    assert set(total) == {"imu_only", "ahrs", "fused"}
+    assert set(total) == {"imu_only", "ahrs", "fused", "vqf", "imufusion"}
+    assert total["fused"] < 0.6 * min(total["vqf"], total["imufusion"])  # and than the peer AHRS
     assert total["imu_only"] > 5.0  # the drift really hurts
     assert total["fused"] < 0.6 * total["imu_only"]
     assert r["estimators"]["fused"]["rmse_deg"]["yaw"] < 0.5 * r["estimators"]["imu_only"]["rmse_deg"]["yaw"]
@@ -51,7 +52,7 @@ def test_flow_fusion_beats_gyro_integration_under_an_unknown_bias(fused):
 def test_outputs_carry_every_estimator_with_units(fused):
     flight, r = fused
     t = pq.read_table(flight / "attitude.parquet")
-    assert set(t.column("estimator").to_pylist()) == {"imu_only", "ahrs", "fused"}
+    assert set(t.column("estimator").to_pylist()) == {"imu_only", "ahrs", "fused", "vqf", "imufusion"}
     assert t.schema.field("roll").metadata[b"unit"] == b"rad"
     q = np.stack([t.column(c).to_numpy() for c in ("qw", "qx", "qy", "qz")], axis=1)
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)
