@@ -27,8 +27,13 @@ def main() -> None:
 
     args.cache.mkdir(parents=True, exist_ok=True)
     log = args.cache / f"flight_{args.minutes:g}min.mcap"
-    if not log.exists():
-        simulate(SimConfig(kind="flight", duration_s=args.minutes * 60, seed=5, fps=20, image_format="jpeg"), log)
+    if not log.exists():  # in a child process, so that its memory does not count below
+        import multiprocessing
+
+        cfg = SimConfig(kind="flight", duration_s=args.minutes * 60, seed=5, fps=20, image_format="jpeg")
+        p = multiprocessing.get_context("spawn").Process(target=simulate, args=(cfg, log))
+        p.start()
+        p.join()
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         row = process_flight(log, Path(tmp) / "flight")

@@ -84,8 +84,23 @@ def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None
                                                                "heading": init.heading_source, "notes": init.notes},
               "flow": None if flow is None else {"pairs": int(flow["ok"].size), "ok": int(flow["ok"].sum())},
               "filters": info, "estimators": {}}
+    # Every fallback taken, by name, so that no run silently differs from what was asked for.
+    fallbacks = []
     if flow is None:
         result["notes"] = ["no flow.parquet: only imu_only and ahrs were run"]
+        fallbacks.append({"what": "no optical flow", "fallback": "fused not run; ahrs (gyro + accel) is the best estimate"})
+    elif not flow["ok"].any():
+        fallbacks.append({"what": "no usable flow pair", "fallback": "fused equals ahrs"})
+    if init.static_s == 0:
+        fallbacks.append({"what": "no motionless start", "fallback": "gyro bias 0 (left to the filter), roll/pitch "
+                                                                     "from the first second's accelerometer"})
+    if model.source == "static-segments":
+        fallbacks.append({"what": "no noise model given", "fallback": "noise from the flight's own static segments; "
+                                                                      "unresolved terms from a conservative default"})
+    fallbacks += [{"what": "noise model for another rate", "fallback": n} for n in model.notes if "made for" in n]
+    if truth is None:
+        fallbacks.append({"what": "no ground truth", "fallback": "heading starts at zero; no error metrics"})
+    result["fallbacks"] = fallbacks
     if truth is not None:
         m, q_true = interpolate_quaternions(truth["t_ns"].to_numpy(), truth[["qw", "qx", "qy", "qz"]].to_numpy(), t)
         for name, (q, _, _, P) in est.items():

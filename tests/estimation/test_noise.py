@@ -110,3 +110,21 @@ def test_no_still_part_and_no_model_is_a_clear_error():
     accel = rng.normal(0, 3.0, (4000, 3)) + [0, 0, 9.8]
     with pytest.raises(ConfigError, match="--noise FILE or --noise-from-datasheet"):
         from_static_segments(t, gyro, accel)
+
+
+def test_fuse_names_every_fallback_in_metrics(tmp_path):
+    """No flow, no truth, no noise file: the run still completes and metrics.json says what it did."""
+    import pyarrow as pa
+
+    from pipeline.tables import write_table
+    from stages.fuse import run_fuse
+
+    t, gyro, accel = still_imu(40.0)
+    write_table(pa.table({"t_ns": t, **{f"gyro_{a}": gyro[:, i] for i, a in enumerate("xyz")},
+                          **{f"accel_{a}": accel[:, i] for i, a in enumerate("xyz")}}), tmp_path / "imu.parquet")
+    (tmp_path / "k.yaml").write_text("gyroscope_noise_density: 2.0e-4\ngyroscope_random_walk: 3.0e-6\nupdate_rate: 400.0\n")
+    r = run_fuse(tmp_path, tmp_path / "k.yaml")
+    whats = {f["what"] for f in r["fallbacks"]}
+    assert whats == {"no optical flow", "no ground truth", "noise model for another rate"}
+    r = run_fuse(tmp_path)
+    assert "no noise model given" in {f["what"] for f in r["fallbacks"]}
