@@ -368,7 +368,7 @@ def _ingest_into(scanner, log: Path, tmp: Path, imu_topic, camera_topic, truth_t
         warn(w)
     meta = {
         "flightfuse_version": __version__,
-        "source": {"path": str(log.resolve()), "sha256": file_sha256(log), "size_bytes": rep.size_bytes},
+        "source": {"path": str(log), "sha256": file_sha256(log), "size_bytes": rep.size_bytes},
         "format": rep.format,
         "topics": [{"topic": c.topic, "type": c.msgtype, "encoding": c.encoding, "count": topic_counts.get(c.topic, 0),
                     "declared": declared.get(c.topic)} for c in _unique_topics(conns)],
