@@ -43,6 +43,11 @@ def _seconds(t_ns, t0):
     return (np.asarray(t_ns, dtype=np.int64) - t0) * 1e-9
 
 
+def _continuous(angle: np.ndarray, col: str) -> np.ndarray:
+    # Yaw wraps at +-180 deg: unwrapped, a turn through south is a curve, not a wall of vertical lines.
+    return np.unwrap(angle) if col == "yaw" else angle
+
+
 def plot_attitude(att: pd.DataFrame, truth: pd.DataFrame | None, path, title: str = "") -> None:
     """Roll, pitch, yaw [deg] of every estimator, and of the truth where there is one."""
     plt = _plt()
@@ -56,9 +61,11 @@ def plot_attitude(att: pd.DataFrame, truth: pd.DataFrame | None, path, title: st
 
             eul = Rotation.from_quat(tr[["qw", "qx", "qy", "qz"]].to_numpy(), scalar_first=True).as_euler("ZYX")[:, ::-1]
             k = ("roll", "pitch", "yaw").index(col)
-            ax.plot(_seconds(tr["t_ns"], t0), np.degrees(eul[:, k]), color=COLORS["truth"], lw=1.6, label="truth")
+            ax.plot(_seconds(tr["t_ns"], t0), np.degrees(_continuous(eul[:, k], col)), color=COLORS["truth"], lw=1.6,
+                    label="truth")
         for name, df in est.items():
-            ax.plot(_seconds(df["t_ns"], t0), np.degrees(df[col]), color=COLORS.get(name), lw=0.9, label=name)
+            ax.plot(_seconds(df["t_ns"], t0), np.degrees(_continuous(df[col].to_numpy(), col)), color=COLORS.get(name),
+                    lw=0.9, label=name)
         ax.set_ylabel(f"{col} [deg]")
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper right", ncol=4, fontsize=8)
