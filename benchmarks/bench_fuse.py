@@ -1,6 +1,9 @@
 """Filter speed: IMU samples per second of the error-state KF (numba), with and without flow.
 
-    python benchmarks/bench_fuse.py [FLIGHT_DIR]     (default: data/flights/flight, from make demo)
+    python benchmarks/bench_fuse.py [FLIGHT_DIR [FLOW_DIR]]  (default: data/flights/flight and
+                                                              data/flow/flight, from make demo)
+Side by side on the same data: the peer AHRS baselines VQF (C++ batch call) and imufusion (one Python
+call per sample, its only API).
 The demo flight's IMU is repeated 10 times (30 min at 200 Hz) so that timings are not start-up.
 """
 
@@ -26,8 +29,9 @@ def main() -> None:
     T = np.concatenate([t + k * span for k in range(10)])
     G, A = np.tile(g, (10, 1)), np.tile(a, (10, 1))
     flow = None
-    if (flight / "flow.parquet").exists():
-        fl = pq.read_table(flight / "flow.parquet").to_pandas()
+    flow_dir = Path(sys.argv[2] if len(sys.argv) > 2 else "data/flow/flight")
+    if (flow_dir / "flow.parquet").exists():
+        fl = pq.read_table(flow_dir / "flow.parquet").to_pandas()
         flow = {"t0_ns": np.concatenate([fl["t0_ns"].to_numpy() + k * span for k in range(10)]),
                 "t1_ns": np.concatenate([fl["t1_ns"].to_numpy() + k * span for k in range(10)]),
                 "rotvec": np.tile(fl[["rx", "ry", "rz"]].to_numpy(), (10, 1)),
@@ -45,6 +49,14 @@ def main() -> None:
             run_filter(T, G, A, np.eye(3), np.zeros(3), P0, noise, cfg, flow)
             best = max(best, T.size / (time.perf_counter() - t0))
         print(f"  {name:30s} {best / 1e6:6.2f} M samples/s")
+    from pipeline.estimation.peers import run_imufusion, run_vqf
+
+    for name, fn in (("vqf (peer)", run_vqf), ("imufusion (peer)", run_imufusion)):
+        t0 = time.perf_counter()
+        if fn(T, G, A, np.zeros(3), np.eye(3), 0) is None:
+            print(f"  {name:30s} not installed")
+            continue
+        print(f"  {name:30s} {T.size / (time.perf_counter() - t0) / 1e6:6.2f} M samples/s")
 
 
 if __name__ == "__main__":
