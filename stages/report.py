@@ -150,7 +150,8 @@ def main() -> None:
     with atomic_path(plots / "rmse.csv", suffix=".csv") as tmp:
         long.to_csv(tmp, index=False)
     if (dst / "rmse.png").exists():
-        shutil.copyfile(dst / "rmse.png", plots / "rmse.png")
+        with atomic_path(plots / "rmse.png", suffix=".png") as tmp:
+            shutil.copyfile(dst / "rmse.png", tmp)
     print(f"report: {dst}/index.html ({len(flights)} flight(s)); metrics {params.get('metrics', 'data/metrics.json')}")
 
 
