@@ -5,6 +5,8 @@
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +18,7 @@ from pipeline.errors import FlightfuseError
 from pipeline.report.flow_plot import plot_flow_quality
 from pipeline.tables import atomic_path, write_table
 from pipeline.vision.decode import to_gray
-from pipeline.vision.flow import CameraModel, FlowConfig, compute_flow
+from pipeline.vision.flow import CameraModel, FlowConfig, compute_flow, finish_flow, measure_pairs
 from pipeline.vision.gyro_prior import GyroAttitude, TiltPrior, initial_tilt, static_bias
 from stages.common import file_digest, flight_key, is_current, load_params, prune, run_flights, run_stage, write_key
 
@@ -24,10 +26,29 @@ FLOW_UNITS = {"t0_ns": "ns", "t1_ns": "ns", "rx": "rad", "ry": "rad", "rz": "rad
               "gyro_disagreement_deg": "deg", **{f"cov_{a}{b}": "rad^2" for a in "xyz" for b in "xyz"}}
 
 
-def iter_frames(path: Path, undecodable: list[int]):
-    for batch in pq.ParquetFile(path).iter_batches(batch_size=64):
+def iter_frames(path: Path, undecodable: list[int], span: tuple[int, int] | None = None):
+    """Decoded frames of frames.parquet, all or rows ``span[0]..span[1]`` (inclusive), streamed."""
+    # pre_buffer=False: with pyarrow's default read-ahead, iterating a multi-GB frames file keeps
+    # every buffered column chunk alive (measured: 1.1 GB RSS for 12 000 JPEG frames; 190 MB without).
+    pf = pq.ParquetFile(path, pre_buffer=False)
+    lo, hi = span if span is not None else (0, pf.metadata.num_rows - 1)
+    groups, first = [], None
+    row = 0
+    for g in range(pf.metadata.num_row_groups):
+        n = pf.metadata.row_group(g).num_rows
+        if row + n > lo and row <= hi:
+            groups.append(g)
+            first = row if first is None else first
+        row += n
+    if not groups:
+        return
+    index = first
+    for batch in pf.iter_batches(batch_size=64, row_groups=groups):
         c = batch.to_pydict()
         for i in range(len(c["t_ns"])):
+            index += 1
+            if not lo <= index - 1 <= hi:
+                continue
             try:
                 img = to_gray(c["encoding"][i], c["data"][i], c["width"][i], c["height"][i], c["step"][i],
                               c["big_endian"][i])
@@ -37,7 +58,16 @@ def iter_frames(path: Path, undecodable: list[int]):
             yield int(c["t_ns"][i]), img
 
 
-def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out_dir: Path | None = None) -> dict:
+def _measure_span(frames_path: Path, span: tuple[int, int], model, gyro, cfg, tilt):
+    undecodable: list[int] = []
+    return measure_pairs(iter_frames(frames_path, undecodable, span), model, gyro, cfg, None, tilt), undecodable
+
+
+MIN_FRAMES_PER_WORKER = 600  # below this, starting another worker costs more than it saves
+
+
+def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out_dir: Path | None = None,
+             workers: int | None = None) -> dict:
     """Flow of one per-flight folder; outputs go to ``out_dir`` (default: the flight folder)."""
     flight = Path(flight)
     out = Path(out_dir) if out_dir is not None else flight
@@ -67,8 +97,23 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
         ahrs = run_filter(t, g, a, init.R0, init.bias, P0, GyroNoise(2e-4, 1e-5, 5e-5, 100.0), FilterConfig(use_flow=False))
         tilt = TiltPrior(GyroAttitude(t, quat_from_matrix(ahrs.R)), np.eye(3), model.R_body_cam)
     undecodable: list[int] = []
-    res = compute_flow(iter_frames(flight / "frames.parquet", undecodable), model, gyro,
-                       FlowConfig(time_offset=time_offset), progress=progress, tilt=tilt)
+    cfg = FlowConfig(time_offset=time_offset)
+    frames_path = flight / "frames.parquet"
+    n_frames = pq.ParquetFile(frames_path).metadata.num_rows
+    workers = workers or min(os.cpu_count() or 1, max(1, n_frames // MIN_FRAMES_PER_WORKER))
+    if workers <= 1:
+        res = compute_flow(iter_frames(frames_path, undecodable), model, gyro, cfg, progress=progress, tilt=tilt)
+    else:
+        # Spans of the frame sequence measured concurrently in threads: OpenCV releases the GIL in
+        # decoding, tracking and fitting (1.4x on 2 cores on the demo flight; spawned processes were
+        # no faster once their start-up is paid, and cannot run inside Dask's daemonic workers).
+        # Neighbouring spans share their boundary frame, so no pair is lost; tracks restart there.
+        bounds = np.linspace(0, n_frames - 1, workers + 1).round().astype(int)
+        spans = [(int(bounds[k]), int(bounds[k + 1])) for k in range(workers)]
+        with ThreadPoolExecutor(workers) as pool:
+            parts = list(pool.map(lambda sp: _measure_span(frames_path, sp, model, gyro, cfg, tilt), spans))
+        undecodable = [t for part in parts for t in part[1]]
+        res = finish_flow([r for part in parts for r in part[0]], model, gyro, cfg)
     if res.t0_ns.size == 0:
         raise FlightfuseError(f"{flight}: fewer than two decodable frames")
     cols = {"t0_ns": res.t0_ns, "t1_ns": res.t1_ns, "rx": res.rotvec[:, 0], "ry": res.rotvec[:, 1],

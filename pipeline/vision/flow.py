@@ -103,6 +103,16 @@ def compute_flow(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, g
     ``tilt`` (optional) supplies the ground's normal in the camera frame as a prior for the planar fit.
     """
     cfg = config or FlowConfig()
+    return finish_flow(measure_pairs(frames, model, gyro, cfg, progress, tilt), model, gyro, cfg)
+
+
+def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, gyro: GyroAttitude | None,
+                  cfg: FlowConfig, progress: Callable[[int], None] | None = None,
+                  tilt: TiltPrior | None = None) -> list[tuple[int, int, object]]:
+    """The per-frame work (tracking and one rotation fit per consecutive pair): ``(t0_cam, t1_cam, fit)``.
+
+    Independent spans of a frame sequence can be measured in parallel and their lists concatenated
+    (the tracks restart at each span's first frame); :func:`finish_flow` then needs them all."""
     tracker = KltTracker(cfg.tracker)
     shift0 = model.timeshift_s if cfg.time_offset in ("auto", "camchain") else float(cfg.time_offset)
     R_bc = model.R_body_cam
@@ -142,6 +152,15 @@ def compute_flow(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, g
         prev_t, prev_img = t_cam, img
         if progress:
             progress(i)
+    return rows
+
+
+def finish_flow(rows: list[tuple[int, int, object]], model: CameraModel, gyro: GyroAttitude | None,
+                cfg: FlowConfig) -> FlowResult:
+    """Body-frame rotations, covariances, quality flags, the camera-IMU time offset and the gyro gate
+    over every measured pair."""
+    shift0 = model.timeshift_s if cfg.time_offset in ("auto", "camchain") else float(cfg.time_offset)
+    R_bc = model.R_body_cam
     n = len(rows)
     t0c = np.array([r[0] for r in rows], dtype=np.int64)
     t1c = np.array([r[1] for r in rows], dtype=np.int64)
