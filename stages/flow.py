@@ -63,7 +63,7 @@ def _measure_span(frames_path: Path, span: tuple[int, int], model, gyro, cfg, ti
     return measure_pairs(iter_frames(frames_path, undecodable, span), model, gyro, cfg, None, tilt), undecodable
 
 
-MIN_FRAMES_PER_WORKER = 600  # below this, starting another worker costs more than it saves
+SPAN_FRAMES = 1200  # frames per independently tracked span (60 s at 20 fps)
 
 
 def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out_dir: Path | None = None,
@@ -100,16 +100,19 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
     cfg = FlowConfig(time_offset=time_offset)
     frames_path = flight / "frames.parquet"
     n_frames = pq.ParquetFile(frames_path).metadata.num_rows
-    workers = workers or min(os.cpu_count() or 1, max(1, n_frames // MIN_FRAMES_PER_WORKER))
-    if workers <= 1:
+    # The spans are fixed by the frame count, never by the machine: the same log gives the same
+    # flow.parquet on 2 cores and on 64 (only the number of threads working through them differs).
+    n_spans = max(1, int(np.ceil((n_frames - 1) / SPAN_FRAMES)))
+    workers = min(workers or os.cpu_count() or 1, n_spans)
+    if n_spans == 1:
         res = compute_flow(iter_frames(frames_path, undecodable), model, gyro, cfg, progress=progress, tilt=tilt)
     else:
         # Spans of the frame sequence measured concurrently in threads: OpenCV releases the GIL in
         # decoding, tracking and fitting (1.4x on 2 cores on the demo flight; spawned processes were
         # no faster once their start-up is paid, and cannot run inside Dask's daemonic workers).
         # Neighbouring spans share their boundary frame, so no pair is lost; tracks restart there.
-        bounds = np.linspace(0, n_frames - 1, workers + 1).round().astype(int)
-        spans = [(int(bounds[k]), int(bounds[k + 1])) for k in range(workers)]
+        bounds = np.minimum(np.arange(n_spans + 1) * SPAN_FRAMES, n_frames - 1)
+        spans = [(int(bounds[k]), int(bounds[k + 1])) for k in range(n_spans)]
         with ThreadPoolExecutor(workers) as pool:
             parts = list(pool.map(lambda sp: _measure_span(frames_path, sp, model, gyro, cfg, tilt), spans))
         undecodable = [t for part in parts for t in part[1]]

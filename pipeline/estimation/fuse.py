@@ -50,6 +50,11 @@ def initialise(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, truth_q0: 
     return Initial(R0, bias, static_s, heading, notes)
 
 
+def _entry(res) -> tuple:
+    sig = np.sqrt(np.maximum(np.stack([res.P[:, 0, 0], res.P[:, 1, 1], res.P[:, 2, 2]], axis=1), 0.0))
+    return quat_from_matrix(res.R), res.bias, sig, res.P[:, 0:3, 0:3]
+
+
 def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q0=None,
                  peers: bool = True) -> tuple[dict, Initial, dict]:
     """All estimators over one record: {name: (q (n,4), bias (n,3), sigma_rpy (n,3) or None, P_att or None)};
@@ -65,8 +70,7 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
         if name == "fused" and flow is None:
             continue
         res = run_filter(t_ns, gyro, accel, init.R0, init.bias, P0, noise, cfg, flow)
-        sig = np.sqrt(np.maximum(np.stack([res.P[:, 0, 0], res.P[:, 1, 1], res.P[:, 2, 2]], axis=1), 0.0))
-        out[name] = (quat_from_matrix(res.R), res.bias, sig, res.P[:, 0:3, 0:3])
+        out[name] = _entry(res)
         info[name] = {"flow_used": res.flow_used, "flow_rejected": res.flow_rejected, "accel_used": res.accel_used}
     out["imu_only"] = out["imu_only"] + (None,)
     if peers:

@@ -97,3 +97,15 @@ def test_the_same_flight_from_its_calibration_log_its_kalibr_yaml_and_its_own_st
         vals = [r["estimators"][est]["rmse_deg"]["total"] for r in runs.values()]
         assert max(vals) - min(vals) <= max(0.25 * min(vals), 0.3), (est, vals)
     assert runs["static-segments"]["noise"]["flags"]  # B and K were not measured: said so
+
+
+def test_flow_does_not_depend_on_the_number_of_threads(fused, tmp_path):
+    """Spans of the frame sequence are fixed by the frame count, so 1 or 3 threads give the same file."""
+    import pandas as pd
+
+    flight, _ = fused
+    run_flow(flight, workers=1, out_dir=tmp_path / "one")
+    run_flow(flight, workers=3, out_dir=tmp_path / "three")
+    a, b = (pd.read_parquet(tmp_path / d / "flow.parquet") for d in ("one", "three"))
+    assert len(a) > 1200  # more than one span
+    pd.testing.assert_frame_equal(a, b)
