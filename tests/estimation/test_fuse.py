@@ -26,7 +26,8 @@ rate_hz: 200.0
 @pytest.fixture(scope="module")
 def fused(tmp_path_factory):
     root = tmp_path_factory.mktemp("fuse")
-    cfg = short_flight(90.0, fps=20.0, texel_m=0.04)
+    # The issue's case: a consumer-MEMS flight of at least 2 minutes (150 s).
+    cfg = short_flight(150.0, fps=20.0, texel_m=0.04)
     # A warm-up drift of up to 0.9 deg/s that the still start cannot see (time constant 40 s).
     cfg = dataclasses.replace(cfg, plan=dataclasses.replace(cfg.plan, altitude_m=25.0),
                               imu_overrides={"gyro.thermal_drift": [0.01, -0.01, 0.015],
@@ -42,9 +43,9 @@ def test_flow_fusion_beats_gyro_integration_under_an_unknown_bias(fused):
     _, r = fused
     total = {k: v["rmse_deg"]["total"] for k, v in r["estimators"].items()}
     assert set(total) == {"imu_only", "ahrs", "fused", "vqf", "imufusion"}
-    assert total["fused"] < 0.6 * min(total["vqf"], total["imufusion"])  # and than the peer AHRS
+    assert total["fused"] <= 0.25 * min(total["vqf"], total["imufusion"])  # and the best peer AHRS
     assert total["imu_only"] > 5.0  # the drift really hurts
-    assert total["fused"] < 0.6 * total["imu_only"]
+    assert total["fused"] <= 0.25 * total["imu_only"]  # measured 0.17 (seeds 8, 9: 0.19, 0.19)
     assert r["estimators"]["fused"]["rmse_deg"]["yaw"] < 0.5 * r["estimators"]["imu_only"]["rmse_deg"]["yaw"]
     assert r["filters"]["fused"]["flow_used"] > 100
 
@@ -79,8 +80,9 @@ def test_a_still_imu_stays_put_and_its_filter_is_consistent():
 
 def test_the_same_flight_from_its_calibration_log_its_kalibr_yaml_and_its_own_still_start(fused, tmp_path):
     """Noise from (a) a calibration log of the same IMU model, (b) the Kalibr yaml written from it,
-    (c) the flight's static segments: total-angle RMSE of ahrs and fused within 25 % (or 0.3 deg) of
-    each other, and each run names its source (the tolerance documented in the README)."""
+    (c) the flight's static segments: total-angle RMSE within 25 % (ahrs) and 40 % (fused, whose flow
+    gating reacts to the bias model) of each other, and each run names its source (the tolerances
+    documented in the README)."""
     from pipeline.sim.simulate import SimConfig
     from stages.allan import run_allan
 
@@ -93,9 +95,9 @@ def test_the_same_flight_from_its_calibration_log_its_kalibr_yaml_and_its_own_st
     for source, r in runs.items():
         assert r["noise"]["source"] == source
     assert json.loads((flight / "metrics.json").read_text())["noise"]["source"] == "static-segments"  # the last run
-    for est in ("ahrs", "fused"):
+    for est, tol in (("ahrs", 0.25), ("fused", 0.40)):
         vals = [r["estimators"][est]["rmse_deg"]["total"] for r in runs.values()]
-        assert max(vals) - min(vals) <= max(0.25 * min(vals), 0.3), (est, vals)
+        assert max(vals) - min(vals) <= max(tol * min(vals), 0.3), (est, vals)
     assert runs["static-segments"]["noise"]["flags"]  # B and K were not measured: said so
 
 
