@@ -26,6 +26,18 @@ def _plt():
     return plt
 
 
+def _finish(plt, fig, path, title: str, axes=None, xlabel: str | None = None) -> None:
+    """Legend on the top row and x label on the bottom row of stacked axes, title, PNG, close.
+    ``format`` is explicit: the caller writes through a temporary name (``*.png.part``)."""
+    if axes is not None:
+        axes[0].legend(loc="upper right", ncol=4, fontsize=8)
+        axes[-1].set_xlabel(xlabel)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110, format="png")
+    plt.close(fig)
+
+
 def _decimate(n: int) -> slice:
     return slice(None, None, max(1, n // MAX_POINTS))
 
@@ -68,12 +80,7 @@ def plot_attitude(att: pd.DataFrame, truth: pd.DataFrame | None, path, title: st
                     lw=0.9, label=name)
         ax.set_ylabel(f"{col} [deg]")
         ax.grid(alpha=0.3)
-    axes[0].legend(loc="upper right", ncol=4, fontsize=8)
-    axes[-1].set_xlabel("time since the first IMU sample [s]")
-    fig.suptitle(title or "Attitude (body FLU -> world ENU, ZYX Euler)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110, format="png")
-    plt.close(fig)
+    _finish(plt, fig, path, title or "Attitude (body FLU -> world ENU, ZYX Euler)", axes, "time since the first IMU sample [s]")
 
 
 def error_series(att: pd.DataFrame, truth: pd.DataFrame) -> dict[str, pd.DataFrame]:
@@ -97,7 +104,7 @@ def plot_errors(att: pd.DataFrame, truth: pd.DataFrame, path, title: str = "") -
     series = error_series(att, truth)
     t0 = int(att["t_ns"].min())
     fig, axes = plt.subplots(3, 1, figsize=(10, 7.5), sharex=True)
-    for k, (ax, axis) in enumerate(zip(axes, "xyz")):
+    for ax, axis in zip(axes, "xyz"):
         for name, df in series.items():
             t = _seconds(df["t_ns"], t0)
             c = COLORS.get(name)
@@ -107,12 +114,7 @@ def plot_errors(att: pd.DataFrame, truth: pd.DataFrame, path, title: str = "") -
                 ax.fill_between(t, -3 * np.degrees(s), 3 * np.degrees(s), color=c, alpha=0.12, lw=0)
         ax.set_ylabel(f"error about body {axis} [deg]")
         ax.grid(alpha=0.3)
-    axes[0].legend(loc="upper right", ncol=4, fontsize=8)
-    axes[-1].set_xlabel("time [s]  (shaded: the filter's own +-3 sigma)")
-    fig.suptitle(title or "Attitude error against truth")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110, format="png")
-    plt.close(fig)
+    _finish(plt, fig, path, title or "Attitude error against truth", axes, "time [s]  (shaded: the filter's own +-3 sigma)")
 
 
 def plot_bias(att: pd.DataFrame, path, title: str = "") -> None:
@@ -125,12 +127,7 @@ def plot_bias(att: pd.DataFrame, path, title: str = "") -> None:
             ax.plot(_seconds(df["t_ns"], t0), np.degrees(df[f"bias_{axis}"]), color=COLORS.get(name), lw=0.9, label=name)
         ax.set_ylabel(f"bias {axis} [deg/s]")
         ax.grid(alpha=0.3)
-    axes[0].legend(loc="upper right", ncol=4, fontsize=8)
-    axes[-1].set_xlabel("time [s]")
-    fig.suptitle(title or "Gyro bias estimates")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110, format="png")
-    plt.close(fig)
+    _finish(plt, fig, path, title or "Gyro bias estimates", axes, "time [s]")
 
 
 def plot_batch_rmse(summary: pd.DataFrame, path, title: str = "") -> None:
@@ -149,7 +146,4 @@ def plot_batch_rmse(summary: pd.DataFrame, path, title: str = "") -> None:
     ax.set_yscale("log")
     ax.grid(alpha=0.3, axis="y")
     ax.legend(fontsize=8)
-    fig.suptitle(title or "Attitude error by flight and estimator")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110, format="png")
-    plt.close(fig)
+    _finish(plt, fig, path, title or "Attitude error by flight and estimator")
