@@ -28,6 +28,13 @@ console = Console(stderr=True)
 out = Console(width=None if sys.stdout.isatty() else 132)
 
 
+# The noise-model options fuse, run and batch share (the first given source wins, see `fuse --help`).
+DatasheetOption = Annotated[Optional[str], typer.Option(help="A datasheet preset: " + ", ".join(sorted(DATASHEETS)) + ".")]
+GyroWhiteOption = Annotated[Optional[float], typer.Option(help="Gyro white noise N \\[rad/s/sqrt(Hz)].")]
+GyroRandomWalkOption = Annotated[Optional[float], typer.Option(help="Gyro rate random walk K \\[rad/s^2/sqrt(Hz)].")]
+GyroBiasInstabilityOption = Annotated[Optional[float], typer.Option(help="Gyro bias instability B \\[rad/s].")]
+
+
 class Kind(str, Enum):
     static = "static"
     flight = "flight"
@@ -263,10 +270,10 @@ segments. metrics.json names the one used and flags every value that was not mea
 def fuse(
     flight: Annotated[Path, typer.Argument(help="A per-flight folder (imu.parquet; flow.parquet and truth.parquet if present).")],
     noise: Annotated[Optional[Path], typer.Option(help="imu_noise.yaml from flightfuse allan, or a Kalibr imu.yaml (flat or imu0:).")] = None,
-    noise_from_datasheet: Annotated[Optional[str], typer.Option(help="A datasheet preset: " + ", ".join(sorted(DATASHEETS)) + ".")] = None,
-    gyro_noise_density: Annotated[Optional[float], typer.Option(help="Gyro white noise N \\[rad/s/sqrt(Hz)].")] = None,
-    gyro_random_walk: Annotated[Optional[float], typer.Option(help="Gyro rate random walk K \\[rad/s^2/sqrt(Hz)].")] = None,
-    gyro_bias_instability: Annotated[Optional[float], typer.Option(help="Gyro bias instability B \\[rad/s].")] = None,
+    noise_from_datasheet: DatasheetOption = None,
+    gyro_noise_density: GyroWhiteOption = None,
+    gyro_random_walk: GyroRandomWalkOption = None,
+    gyro_bias_instability: GyroBiasInstabilityOption = None,
 ) -> None:
     """Re-run the attitude estimators (gyro only, AHRS, fused with flow): attitude.parquet, metrics.json."""
     from stages.fuse import run_fuse
@@ -291,6 +298,18 @@ def fuse(
     for n in r.get("notes", []):
         console.print(f"[yellow]note:[/yellow] {n}", highlight=False)
     out.print(f"wrote    {flight}/attitude.parquet, metrics.json")
+
+
+def _calibrate_into(output: Path, calibration: Path | None, noise: Path | None, announce: bool):
+    """With a calibration log: Allan-calibrate it into OUTPUT/calib and use its imu_noise.yaml.
+    Returns (noise file, calibration folder or None)."""
+    if calibration is None:
+        return noise, None
+    from stages.flight import calibrate_log
+
+    if announce:
+        console.print(f"calibrating {calibration} (Allan variance)", highlight=False)
+    return calibrate_log(calibration, output / "calib"), output / "calib"
 
 
 def _noise_values(gyro_noise_density, gyro_random_walk, gyro_bias_instability) -> dict:
@@ -334,24 +353,19 @@ def run(
     output: Annotated[Path, typer.Option("-o", "--output", help="Folder for every output of this flight.")],
     calibration: Annotated[Optional[Path], typer.Option(help="A static calibration log: Allan-calibrate it first and use its noise model.")] = None,
     noise: Annotated[Optional[Path], typer.Option(help="imu_noise.yaml or a Kalibr imu.yaml.")] = None,
-    noise_from_datasheet: Annotated[Optional[str], typer.Option(help="A datasheet preset: " + ", ".join(sorted(DATASHEETS)) + ".")] = None,
-    gyro_noise_density: Annotated[Optional[float], typer.Option(help="Gyro white noise N \\[rad/s/sqrt(Hz)].")] = None,
-    gyro_random_walk: Annotated[Optional[float], typer.Option(help="Gyro rate random walk K \\[rad/s^2/sqrt(Hz)].")] = None,
-    gyro_bias_instability: Annotated[Optional[float], typer.Option(help="Gyro bias instability B \\[rad/s].")] = None,
+    noise_from_datasheet: DatasheetOption = None,
+    gyro_noise_density: GyroWhiteOption = None,
+    gyro_random_walk: GyroRandomWalkOption = None,
+    gyro_bias_instability: GyroBiasInstabilityOption = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress output.")] = False,
 ) -> None:
     """All stages for one flight: ingest, (calibration,) flow, fuse, report."""
-    from stages.flight import calibrate_log, process_flight
+    from stages.flight import process_flight
 
     if calibration is not None and noise is not None:
         raise FlightfuseError("give --calibration or --noise, not both")
     values = _noise_values(gyro_noise_density, gyro_random_walk, gyro_bias_instability)
-    calib_dir = None
-    if calibration is not None:
-        if not quiet:
-            console.print(f"calibrating {calibration} (Allan variance)", highlight=False)
-        calib_dir = output / "calib"
-        noise = calibrate_log(calibration, calib_dir)
+    noise, calib_dir = _calibrate_into(output, calibration, noise, announce=not quiet)
     say = (lambda stage: None) if quiet else (lambda stage: console.print(f"{stage} ...", highlight=False))
     row = process_flight(log, output, noise, noise_from_datasheet, values, calib_dir=calib_dir, progress=say)
     if not quiet:
@@ -377,7 +391,7 @@ def batch(
     output: Annotated[Path, typer.Option("-o", "--output", help="Root folder: one sub-folder per flight.")],
     calibration: Annotated[Optional[Path], typer.Option(help="A static calibration log shared by all flights.")] = None,
     noise: Annotated[Optional[Path], typer.Option(help="imu_noise.yaml or a Kalibr imu.yaml shared by all flights.")] = None,
-    noise_from_datasheet: Annotated[Optional[str], typer.Option(help="A datasheet preset.")] = None,
+    noise_from_datasheet: DatasheetOption = None,
     executor: Annotated[Optional[str], typer.Option(help="local (process pool, default) | dask (local cluster) | dask://HOST:PORT.")] = None,
     workers: Annotated[Optional[int], typer.Option(help="Worker processes (default: one per core).")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress output.")] = False,
@@ -387,7 +401,7 @@ def batch(
 
     from pipeline.executor import describe
     from pipeline.executor import executor as make_executor
-    from stages.flight import calibrate_log, process_flight
+    from stages.flight import process_flight
     from stages.report import write_batch_report
 
     if calibration is not None and noise is not None:
@@ -396,10 +410,7 @@ def batch(
     dupes = sorted({n for n in names if names.count(n) > 1})
     if dupes:
         raise FlightfuseError(f"several logs would share an output folder: {', '.join(dupes)} (rename them)")
-    calib_dir = None
-    if calibration is not None:
-        calib_dir = output / "calib"
-        noise = calibrate_log(calibration, calib_dir)
+    noise, calib_dir = _calibrate_into(output, calibration, noise, announce=False)
     rows, failures = [], []
     with make_executor(executor, workers) as pool, _progress(quiet, f"{len(logs)} flights on {describe(executor)}") as bar:
         futures = {pool.submit(process_flight, str(log), str(output / name), str(noise) if noise else None,
