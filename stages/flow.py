@@ -88,14 +88,15 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
     if initial_tilt(t, a) is not None:
         # The ground's normal prior comes from the AHRS (gyro + accelerometer gravity): its tilt does
         # not drift like the gyro's alone, and every degree of tilt error biases the flow rotation.
-        from pipeline.estimation.eskf import FilterConfig, GyroNoise, run_filter
-        from pipeline.estimation.fuse import initialise
+        # A generic consumer-MEMS noise model (the flow stage has no noise input): the filter's tilt
+        # is held by gravity, so the exact values matter little; a warm-up seen at the still start
+        # still raises the bias noise (pipeline.estimation.fuse.warmup_bias_psd).
+        from pipeline.estimation.eskf import GyroNoise
+        from pipeline.estimation.fuse import ahrs_attitude
         from pipeline.so3 import quat_from_matrix
 
-        init = initialise(t, g, a, None)
-        P0 = np.diag([np.radians(1.0) ** 2] * 2 + [np.pi**2] + [1e-8] * 3)
-        ahrs = run_filter(t, g, a, init.R0, init.bias, P0, GyroNoise(2e-4, 1e-5, 5e-5, 100.0), FilterConfig(use_flow=False))
-        tilt = TiltPrior(GyroAttitude(t, quat_from_matrix(ahrs.R)), np.eye(3), model.R_body_cam)
+        R_ahrs = ahrs_attitude(t, g, a, GyroNoise(2e-4, 1e-5, 5e-5, 100.0))
+        tilt = TiltPrior(GyroAttitude(t, quat_from_matrix(R_ahrs)), np.eye(3), model.R_body_cam)
     undecodable: list[int] = []
     cfg = FlowConfig(time_offset=time_offset)
     frames_path = flight / "frames.parquet"

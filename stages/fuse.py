@@ -94,6 +94,8 @@ def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None
     if init.static_s == 0:
         fallbacks.append({"what": "no motionless start", "fallback": "gyro bias 0 (left to the filter), roll/pitch "
                                                                      "from the first second's accelerometer"})
+    fallbacks += [{"what": "gyro bias drifting at the still start", "fallback": n}
+                  for n in init.notes if n.startswith("gyro bias drifting")]
     if model.source == "static-segments":
         fallbacks.append({"what": "no noise model given", "fallback": "noise from the flight's own static segments; "
                                                                       "unresolved terms from a conservative default"})

@@ -2,10 +2,21 @@
 optical-flow relative rotations (stochastic cloning).
 
 Nominal state: quaternion q (body -> world, w x y z) and gyro bias b. Error state (right / body
-frame): R_true = R exp([dtheta]x), b_true = b + db. When a flow interval [t0, t1] opens, the attitude
-error at t0 is cloned (a 9-dim covariance: dtheta, db, dtheta0); at t1 the measured R_b0b1 gives the
-residual y = log(Rhat01^T R_meas) ~ dtheta1 - Rhat01^T dtheta0 + noise, gated by a chi-square test.
-Event times are honoured exactly: an IMU step is split at a flow time (rates interpolated linearly).
+frame): R_true = R exp([dtheta]x), b_true = b + db.
+
+Flow pairs are relative-rotation measurements between two frame times, handled by pre-integration
+(equivalent to stochastic cloning, without its numerical trap): while a pair [t0, t1] is open, the
+filter integrates the bias Jacobian J and the gyro-noise covariance Sig of the predicted relative
+rotation Rhat01, so that at t1
+
+    y = log(Rhat01^T R_meas) = J db0 + w + n,      dtheta1 = Rhat01^T dtheta0 + J db0 + w,
+
+and the update needs only Cov(dtheta0, db0) and Cov(db0) saved at t0. A clone of the whole attitude
+error subtracts two nearly equal variances (absolute attitude, ~1e-4 rad^2) to form the innovation's
+(~1e-9 rad^2); in float64 that drove the covariance indefinite on long flights with good flow.
+Innovations are gated by a chi-square test. Gravity and zero-rate measurements made while a pair is
+open wait until it closes (the specific force rotated into the body frame of that moment). Event
+times are honoured exactly: an IMU step is split at a flow time (rates interpolated linearly).
 
 Process noise comes from the Allan terms: N as angle random walk (var N^2 dt on the angle), K as bias
 random walk (K^2 dt), and B as a Gauss-Markov bias of correlation time T whose short-term random-walk
@@ -37,12 +48,20 @@ class GyroNoise:
     rate_random_walk: float  # K [rad/s^2/sqrt(Hz)]
     bias_instability: float = 0.0  # B [rad/s]
     correlation_time_s: float = 100.0  # T of the GM bias
+    # A warm-up drift seen during the flight's own still start, which a static calibration log (a
+    # sensor at thermal equilibrium) cannot contain: extra bias random-walk PSD [rad^2/s^3].
+    warmup_psd: float = 0.0
+
+    @property
+    def allan_bias_psd(self) -> float:
+        """Random-walk PSD of the bias from the Allan terms [rad^2/s^3]: K^2 plus the GM's 2 sigma^2 / T."""
+        sigma = 0.664 * self.bias_instability / 0.618
+        return self.rate_random_walk**2 + 2.0 * sigma**2 / max(self.correlation_time_s, 1e-3)
 
     @property
     def bias_psd(self) -> float:
-        """Random-walk PSD of the bias [rad^2/s^3]: K^2 plus the GM's 2 sigma^2 / T."""
-        sigma = 0.664 * self.bias_instability / 0.618
-        return self.rate_random_walk**2 + 2.0 * sigma**2 / max(self.correlation_time_s, 1e-3)
+        """The filter's bias random-walk PSD [rad^2/s^3]: the Allan terms plus any warm-up term."""
+        return self.allan_bias_psd + self.warmup_psd
 
 
 @dataclass(frozen=True)
@@ -57,6 +76,11 @@ class FilterConfig:
     accel_window_s: float = 0.1
     accel_gate_g: float = 0.02
     accel_gate_rate: float = 0.2
+    # Gravity gives roll and pitch no better than this [rad], however many samples are averaged: an
+    # accelerometer bias (a consumer part's zero-g offset after calibration, ~0.05-0.1 m/s^2) and
+    # accelerations that last seconds are common to every update. The tilt covariance (world x, y) is
+    # kept at or above it after each gravity update, as a Schmidt "consider" term would.
+    accel_tilt_floor_rad: float = np.radians(0.4)
     flow_gate: float = CHI2_3_999
     # The filter has no scale-factor state: a gyro scale error of this size makes its predicted
     # frame-to-frame rotation wrong in proportion to the rotation; added to the flow's covariance.
@@ -66,6 +90,9 @@ class FilterConfig:
     # recover_bias_rad_s so that an unmodelled bias change can be re-acquired instead of locking out.
     recover_after: int = 10
     recover_bias_rad_s: float = np.radians(0.2)
+    # Zero-rate updates while the vehicle is motionless (a per-sample mask given to run_filter): the
+    # gyro then reads its bias, so a bias that drifts on the ground is followed and yaw does not drift.
+    use_zero_rate: bool = True
 
 
 @numba.njit(cache=True)
@@ -119,11 +146,12 @@ def _exp_jr_into(v, dR, Jr):
 
 
 @numba.njit(cache=True)
-def _propagate(R, b, P, w0, w1, dt, q_ang, q_bias, clone_on, S):
+def _propagate(R, b, P, w0, w1, dt, q_ang, q_bias, pre_on, J, Sig, S):
     """One step of length dt with rates w0 -> w1 (trapezoid): nominal and error covariance, in place.
 
-    F = [[dR^T, -Jr dt, 0], [0, I, 0], [0, 0, I]] is applied block by block: only the attitude rows
-    change. ``S`` is scratch space (8, 3, 3) so that the loop allocates nothing.
+    F = [[dR^T, -Jr dt], [0, I]] is applied block by block: only the attitude rows change. While a
+    flow pair is open (``pre_on``) the relative rotation's bias Jacobian J and its noise covariance
+    Sig are pre-integrated with the same step. ``S`` is scratch space (8, 3, 3): the loop allocates nothing.
     """
     phi = np.empty(3)
     for i in range(3):
@@ -146,17 +174,28 @@ def _propagate(R, b, P, w0, w1, dt, q_ang, q_bias, clone_on, S):
                 nn += A[r, k] * P[k, 3 + c] + Bm[r, k] * P[3 + k, 3 + c]
             M[r, c] = m
             Nn[r, c] = nn
-    if clone_on:
+    if pre_on:
+        # J <- A J + B ; Sig <- A Sig A^T + q dt I
         for r in range(3):
             for c in range(3):
+                v = Bm[r, c]
+                u = 0.0
+                for k in range(3):
+                    v += A[r, k] * J[k, c]
+                    u += A[r, k] * Sig[k, c]
+                T2[r, c] = v
+                T1[r, c] = u
+        for r in range(3):
+            for c in range(3):
+                J[r, c] = T2[r, c]
+        for r in range(3):
+            for c in range(r, 3):
                 v = 0.0
                 for k in range(3):
-                    v += A[r, k] * P[k, 6 + c] + Bm[r, k] * P[3 + k, 6 + c]
-                T2[r, c] = v
-        for r in range(3):
-            for c in range(3):
-                P[r, 6 + c] = T2[r, c]
-                P[6 + c, r] = T2[r, c]
+                    v += T1[r, k] * A[c, k]
+                Sig[r, c] = v
+                Sig[c, r] = v
+            Sig[r, r] += q_ang * dt
     # P'tt = M A^T + N B^T ; P'tb = N
     for r in range(3):
         for c in range(3):
@@ -175,47 +214,102 @@ def _propagate(R, b, P, w0, w1, dt, q_ang, q_bias, clone_on, S):
 
 
 @numba.njit(cache=True)
-def _update(R, b, P, y, H, Rm, gate, dims):
-    S = H @ P @ H.T + Rm
-    Si = np.linalg.inv(S)
+def _apply(R, b, P, y, C, Sy, gate):
+    """Kalman update given the innovation y, its covariance Sy and the state-innovation covariance C (6, 3):
+    K = C Sy^-1, P <- P - K C^T, symmetrised. Rejected (nothing changed) when y^T Sy^-1 y > gate."""
+    Si = np.linalg.inv(Sy)
     d2 = y @ Si @ y
     if d2 > gate:
         return R, b, P, False, d2
-    K = P @ H.T @ Si
+    K = C @ Si
     dx = K @ y
     R = R @ _exp(dx[0:3])
     b = b + dx[3:6]
-    I_KH = np.eye(9) - K @ H
-    P = I_KH @ P @ I_KH.T + K @ Rm @ K.T  # Joseph form
+    P = P - K @ C.T
+    P = 0.5 * (P + P.T)
     return R, b, P, True, d2
+
+
+@numba.njit(cache=True)
+def _update(R, b, P, y, H, Rm, gate):
+    """Standard update for a measurement linear in the error state (H: 3 x 6)."""
+    C = P @ H.T
+    return _apply(R, b, P, y, C, H @ C + Rm, gate)
+
+
+@numba.njit(cache=True)
+def _tilt_floor(R, P, floor2):
+    """Raise the world-x/y (tilt) variance of the attitude error to floor2 where it is below."""
+    Pw = R @ np.ascontiguousarray(P[0:3, 0:3]) @ R.T
+    D = np.zeros((3, 3))
+    for i in range(2):
+        if Pw[i, i] < floor2:
+            D[i, i] = floor2 - Pw[i, i]
+    if D[0, 0] > 0.0 or D[1, 1] > 0.0:
+        P[0:3, 0:3] += R.T @ D @ R
+    return P
+
+
+@numba.njit(cache=True)
+def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, accel_sigma, H, tilt_floor2):
+    """The zero-rate and gravity measurements that waited for the open flow pair to close."""
+    if pend_zr:
+        H[:, :] = 0.0
+        for i in range(3):
+            H[i, 3 + i] = 1.0
+        R, b, P, used, d2 = _update(R, b, P, pend_w - b, H, np.eye(3) * zr_var, 1e9)
+    if pend_acc:
+        fb = (R.T @ R_pend) @ pend_f  # the specific force's direction in the current body frame
+        h = R.T @ np.array([0.0, 0.0, 1.0])
+        H[:, :] = 0.0
+        H[0:3, 0:3] = _skew(h)
+        R, b, P, used, d2 = _update(R, b, P, fb - h, H, np.eye(3) * accel_sigma**2, 1e9)
+        P = _tilt_floor(R, P, tilt_floor2)
+    return R, b, P
 
 
 @numba.njit(cache=True)
 def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r, flow_cov, flow_ok,
          use_accel, use_flow, accel_sigma, accel_gate_g, accel_gate_rate, flow_gate, accel_every,
-         flow_scale_error, flow_floor, recover_after, recover_bias):
+         flow_scale_error, flow_floor, recover_after, recover_bias, still, q_white, tilt_floor2):
     n = t_ns.shape[0]
     Rs = np.zeros((n, 3, 3))
     bs = np.zeros((n, 3))
     Ps = np.zeros((n, 6, 6))
     R = R0.copy()  # updated in place by _propagate
     b = b0.copy()
-    P = np.zeros((9, 9))
-    P[0:6, 0:6] = P0
-    clone_on = False
+    P = P0.copy()
+    pre_on = False
     R_clone = np.eye(3)
+    J = np.zeros((3, 3))  # d(relative rotation error) / d(bias) since the pair opened
+    Sig = np.zeros((3, 3))  # gyro-noise covariance of the relative rotation since the pair opened
+    P0b = np.zeros((3, 3))  # Cov(attitude, bias) and Cov(bias) when the pair opened
+    Pbb0 = np.zeros((3, 3))
     m = flow_t0.shape[0]
-    j = 0  # the flow pair being waited for (opened when clone_on)
+    j = 0  # the flow pair being waited for (opened when pre_on)
     n_flow_used = 0
     n_flow_rejected = 0
     n_accel_used = 0
+    n_zero_rate = 0
     rejected_run = 0
     acc_sum = np.zeros(3)
+    gyr_sum = np.zeros(3)
+    still_n = 0
     acc_n = 0
+    # A gravity / zero-rate measurement made while a pair is open waits until the pair closes (the
+    # pre-integration assumes no update in between); the specific force is then rotated into the
+    # body frame of the moment it is applied.
+    pend_acc = False
+    pend_zr = False
+    pend_f = np.zeros(3)
+    pend_w = np.zeros(3)
+    pend_zr_var = 0.0
+    R_pend = np.eye(3)
     S = np.zeros((8, 3, 3))
+    H = np.zeros((3, 6))
     Rs[0] = R
     bs[0] = b
-    Ps[0] = P[0:6, 0:6]
+    Ps[0] = P
     for k in range(n - 1):
         ta = t_ns[k]
         tb = t_ns[k + 1]
@@ -224,12 +318,12 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
         w_b = gyro[k + 1]
         span = float(tb - ta)
         while use_flow:
-            if not clone_on:
+            if not pre_on:
                 while j < m and (flow_t0[j] < t_cur or flow_t1[j] <= flow_t0[j]):
                     j += 1  # pairs that started before the record (or now, unusable)
             if j >= m:
                 break
-            t_evt = flow_t1[j] if clone_on else flow_t0[j]
+            t_evt = flow_t1[j] if pre_on else flow_t0[j]
             if t_evt > tb:
                 break
             # Propagate exactly to the event, rates interpolated within the IMU step.
@@ -237,18 +331,21 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
             if dt > 0:
                 wa = w_a + (w_b - w_a) * ((t_cur - ta) / span)
                 wb = w_a + (w_b - w_a) * ((t_evt - ta) / span)
-                R, P = _propagate(R, b, P, wa, wb, dt, q_ang, q_bias, clone_on, S)
+                R, P = _propagate(R, b, P, wa, wb, dt, q_ang, q_bias, pre_on, J, Sig, S)
             t_cur = t_evt
-            if clone_on:
+            if pre_on:
                 if flow_ok[j]:
+                    # y = log(Rhat01^T R_meas) = J db0 + w + n; dtheta1 = Rhat01^T dtheta0 + J db0 + w.
                     R01 = R_clone.T @ R
                     y = _log(R01.T @ _exp(flow_r[j]))
-                    H = np.zeros((3, 9))
-                    H[0:3, 0:3] = np.eye(3)
-                    H[0:3, 6:9] = -R01.T
                     rot = np.sqrt(np.sum(flow_r[j] ** 2))
                     Rm = flow_cov[j] + np.eye(3) * (flow_floor**2 + (flow_scale_error * rot) ** 2)
-                    R, b, P, used, d2 = _update(R, b, P, y, H, Rm, flow_gate, 9)
+                    JPJ = J @ Pbb0 @ J.T
+                    Sy = JPJ + Sig + Rm
+                    C = np.zeros((6, 3))
+                    C[0:3, :] = R01.T @ P0b @ J.T + JPJ + Sig
+                    C[3:6, :] = Pbb0 @ J.T
+                    R, b, P, used, d2 = _apply(R, b, P, y, C, 0.5 * (Sy + Sy.T), flow_gate)
                     if used:
                         n_flow_used += 1
                         rejected_run = 0
@@ -259,43 +356,62 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
                             for i in range(3, 6):
                                 P[i, i] += recover_bias**2
                             rejected_run = 0
-                clone_on = False
-                P[6:9, :] = 0.0
-                P[:, 6:9] = 0.0
+                pre_on = False
                 j += 1
+                if pend_acc or pend_zr:
+                    R, b, P = _apply_pending(R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend,
+                                             accel_sigma, H, tilt_floor2)
+                    n_zero_rate += pend_zr
+                    n_accel_used += pend_acc
+                    pend_acc = False
+                    pend_zr = False
             else:
-                R_clone = R.copy()
-                P[6:9, :] = P[0:3, :]
-                P[:, 6:9] = P[:, 0:3]
-                P[6:9, 6:9] = P[0:3, 0:3]
-                clone_on = True
+                R_clone[:, :] = R
+                P0b[:, :] = P[0:3, 3:6]
+                Pbb0[:, :] = P[3:6, 3:6]
+                J[:, :] = 0.0
+                Sig[:, :] = 0.0
+                pre_on = True
         # Remaining part of the step.
         dt = (tb - t_cur) * 1e-9
         if dt > 0:
             wa = w_a + (w_b - w_a) * ((t_cur - ta) / span)
-            R, P = _propagate(R, b, P, wa, w_b, dt, q_ang, q_bias, clone_on, S)
-        # Gravity from the accelerometer, when the body is close to unaccelerated.
+            R, P = _propagate(R, b, P, wa, w_b, dt, q_ang, q_bias, pre_on, J, Sig, S)
+        # Gravity from the accelerometer, when the body is close to unaccelerated; zero rate when still.
         if use_accel:
             acc_sum += accel[k + 1]
+            gyr_sum += w_b
+            still_n += still[k + 1]
             acc_n += 1
         if use_accel and acc_n >= accel_every:
             f = acc_sum / acc_n
-            acc_sum[:] = 0.0
-            acc_n = 0
+            if still_n == acc_n:
+                # Motionless: the mean gyro reading over the window is the bias (white noise N^2 / T).
+                dtw = (t_ns[k + 1] - t_ns[k + 1 - acc_n]) * 1e-9
+                pend_w[:] = gyr_sum / acc_n
+                pend_zr_var = q_white / max(dtw, 1e-6)
+                pend_zr = True
             fn = np.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
             wn = np.sqrt(np.sum((w_b - b) ** 2))
             if abs(fn - GRAVITY) < accel_gate_g * GRAVITY and wn < accel_gate_rate:
-                h = R.T @ np.array([0.0, 0.0, 1.0])
-                y = f / fn - h
-                H = np.zeros((3, 9))
-                H[0:3, 0:3] = _skew(h)
-                Rm = np.eye(3) * accel_sigma**2
-                R, b, P, used, d2 = _update(R, b, P, y, H, Rm, 1e9, 9)
-                n_accel_used += 1
+                pend_f[:] = f / fn
+                R_pend[:, :] = R
+                pend_acc = True
+            acc_sum[:] = 0.0
+            gyr_sum[:] = 0.0
+            still_n = 0
+            acc_n = 0
+        if not pre_on and (pend_acc or pend_zr):
+            R, b, P = _apply_pending(R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend, accel_sigma, H,
+                                     tilt_floor2)
+            n_zero_rate += pend_zr
+            n_accel_used += pend_acc
+            pend_acc = False
+            pend_zr = False
         Rs[k + 1] = R
         bs[k + 1] = b
-        Ps[k + 1] = P[0:6, 0:6]
-    return Rs, bs, Ps, n_flow_used, n_flow_rejected, n_accel_used
+        Ps[k + 1] = P
+    return Rs, bs, Ps, n_flow_used, n_flow_rejected, n_accel_used, n_zero_rate
 
 
 @dataclass
@@ -306,16 +422,21 @@ class FilterOutput:
     flow_used: int
     flow_rejected: int
     accel_used: int
+    zero_rate_used: int = 0
 
 
 def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.ndarray, b0: np.ndarray,
-               P0: np.ndarray, noise: GyroNoise, config: FilterConfig, flow: dict | None = None) -> FilterOutput:
-    """Run the ESKF over the record. ``flow``: t0_ns, t1_ns, rotvec (n,3), cov (n,3,3), ok (n,) on the IMU clock."""
+               P0: np.ndarray, noise: GyroNoise, config: FilterConfig, flow: dict | None = None,
+               still: np.ndarray | None = None) -> FilterOutput:
+    """Run the ESKF over the record. ``flow``: t0_ns, t1_ns, rotvec (n,3), cov (n,3,3), ok (n,) on the IMU clock;
+    ``still``: per-sample motionless mask (zero-rate updates where a whole accelerometer window is still)."""
+    if still is None or not config.use_zero_rate:
+        still = np.zeros(t_ns.size, bool)
     if flow is None or not config.use_flow:
         flow = {"t0_ns": np.zeros(0, np.int64), "t1_ns": np.zeros(0, np.int64), "rotvec": np.zeros((0, 3)),
                 "cov": np.zeros((0, 3, 3)), "ok": np.zeros(0, bool)}
     order = np.argsort(flow["t0_ns"], kind="stable")
-    Rs, bs, Ps, fu, fr, au = _run(
+    Rs, bs, Ps, fu, fr, au, zu = _run(
         np.ascontiguousarray(t_ns, dtype=np.int64), np.ascontiguousarray(gyro, dtype=np.float64),
         np.ascontiguousarray(accel, dtype=np.float64), np.ascontiguousarray(R0, dtype=np.float64),
         np.ascontiguousarray(b0, dtype=np.float64), np.ascontiguousarray(P0, dtype=np.float64),
@@ -327,5 +448,6 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         float(config.accel_gate_g), float(config.accel_gate_rate), float(config.flow_gate),
         max(int(round(config.accel_window_s / max(np.median(np.diff(t_ns)) * 1e-9, 1e-6))), 1),
         float(config.flow_scale_error), float(config.flow_floor_rad), int(config.recover_after),
-        float(config.recover_bias_rad_s))
-    return FilterOutput(Rs, bs, Ps, int(fu), int(fr), int(au))
+        float(config.recover_bias_rad_s), np.ascontiguousarray(still, dtype=np.int64), float(noise.white**2),
+        float(config.accel_tilt_floor_rad**2) if config.use_accel else 0.0)
+    return FilterOutput(Rs, bs, Ps, int(fu), int(fr), int(au), int(zu))

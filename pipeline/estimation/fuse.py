@@ -3,14 +3,21 @@ initialised from the motionless start, with metrics against truth."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.calib.static_segments import static_segments
-from pipeline.estimation.eskf import FilterConfig, GyroNoise, run_filter
+from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, run_filter
+from pipeline.estimation.smoother import combine_two_filters, run_backward
 from pipeline.so3 import integrate_gyro, quat_from_matrix
+
+
+#: How long a warm-up drift seen during the still start is assumed to go on [s]: thermal time
+#: constants of small MEMS boards are 0.5-5 min; the drift rate times this is the change allowed for.
+WARMUP_TIME_S = 60.0
 
 
 @dataclass
@@ -20,11 +27,56 @@ class Initial:
     static_s: float
     heading_source: str
     notes: list[str] = field(default_factory=list)
+    bias_rate: np.ndarray | None = None  # gyro bias drift during the still start [rad/s^2] (None: no still start)
+    bias_rate_sigma: np.ndarray | None = None  # its 1-sigma from the white noise [rad/s^2]
 
 
-def initialise(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, truth_q0: np.ndarray | None) -> Initial:
+def motionless_mask(t_ns: np.ndarray, segs) -> np.ndarray:
+    """Per-sample mask of the motionless segments."""
+    still = np.zeros(t_ns.size, bool)
+    for sg in segs:
+        still[sg.start:sg.stop] = True
+    return still
+
+
+def bias_drift_rate(t_ns: np.ndarray, gyro: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares slope of each gyro axis over a motionless span [rad/s^2] and its 1-sigma from
+    the residual white noise: sigma_slope = sigma_res / sqrt(sum (t - mean t)^2)."""
+    ts = (t_ns - t_ns[0]) * 1e-9
+    ts = ts - ts.mean()
+    sxx = float(np.sum(ts**2))
+    g = gyro - gyro.mean(axis=0)
+    slope = ts @ g / sxx
+    res = g - ts[:, None] * slope[None, :]
+    return slope, res.std(axis=0, ddof=2) / np.sqrt(sxx)
+
+
+def warmup_bias_psd(init: Initial, noise: GyroNoise) -> tuple[float, str | None]:
+    """Extra bias random-walk PSD [rad^2/s^3] for a warm-up drift seen at the still start.
+
+    A drift is taken as real when its slope is over 4 sigma of the white noise and the change it
+    makes over the still start is over 3 sigma of what the Allan bias terms allow there. It is then
+    assumed to go on for WARMUP_TIME_S: a random walk reaching rate * WARMUP_TIME_S in that time has
+    the PSD rate^2 * WARMUP_TIME_S."""
+    if init.bias_rate is None or init.static_s <= 0:
+        return 0.0, None
+    rate = np.abs(init.bias_rate)
+    allowed = 3.0 * np.sqrt(noise.allan_bias_psd * init.static_s)
+    real = (rate > 4.0 * init.bias_rate_sigma) & (rate * init.static_s > allowed)
+    if not real.any():
+        return 0.0, None
+    r = float(rate[real].max())
+    psd = r**2 * WARMUP_TIME_S
+    note = (f"gyro bias drifting during the still start ({np.degrees(r) * 60:.2f} deg/s per minute): a warm-up "
+            f"the noise model cannot contain; bias random walk raised from {np.sqrt(noise.allan_bias_psd):.2e} to "
+            f"{np.sqrt(noise.allan_bias_psd + psd):.2e} rad/s/sqrt(s)")
+    return psd, note
+
+
+def initialise(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, truth_q0: np.ndarray | None,
+               segs=None) -> Initial:
     """Bias, roll and pitch from the motionless start; heading from the first truth sample if any."""
-    segs = static_segments(t_ns, gyro, accel, min_duration_s=2.0)
+    segs = static_segments(t_ns, gyro, accel, min_duration_s=2.0) if segs is None else segs
     notes = []
     if segs and segs[0].start == 0:
         sl = slice(segs[0].start, segs[0].stop)
@@ -47,7 +99,51 @@ def initialise(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, truth_q0: 
     else:
         R0 = R_tilt
         heading = "zero (no ground truth)"
-    return Initial(R0, bias, static_s, heading, notes)
+    rate, rate_sigma = bias_drift_rate(t_ns[sl], gyro[sl]) if static_s > 0 else (None, None)
+    return Initial(R0, bias, static_s, heading, notes, rate, rate_sigma)
+
+
+def final_prior(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, fwd: FilterOutput,
+                noise: GyroNoise, segs) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+    """The backward filter's prior at the last sample. Bias, roll and pitch from a motionless end where
+    the flight has one (information the forward pass never had), else from the forward pass widened
+    (tilt +2 deg; bias 0.5 deg/s, a consumer gyro's turn-on spread, so that the backward pass learns it
+    afresh and its errors stay independent of the forward's). Heading: the forward's, widened by 10 deg
+    about world up; no sensor here measures yaw, so the combination takes no heading from the backward
+    pass (combine_two_filters). A wider heading prior makes the EKF's linearisation invent heading
+    information (30 deg: backward heading errors of 30-40 deg with a 12-deg sigma on the demo)."""
+    R_end, b_end = fwd.R[-1].copy(), fwd.bias[-1].copy()
+    tilt_var = fwd.P[-1][0:2, 0:2].diagonal().max() + np.radians(2.0) ** 2
+    bias_P = fwd.P[-1][3:6, 3:6] + np.eye(3) * max(noise.bias_instability, np.radians(0.5)) ** 2
+    source = "forward pass (no motionless end)"
+    if segs and segs[-1].stop >= t_ns.size:
+        sl = slice(segs[-1].start, segs[-1].stop)
+        b_end = gyro[sl].mean(axis=0)
+        up_b = accel[sl].mean(axis=0)
+        up_b /= np.linalg.norm(up_b)
+        # Tilt the forward's final attitude onto the measured gravity, keeping its heading.
+        tilt, _ = Rotation.align_vectors([up_b], [R_end.T @ np.array([0.0, 0.0, 1.0])])  # in body axes
+        R_end = R_end @ tilt.as_matrix().T
+        tilt_var = np.radians(1.0) ** 2
+        bias_P = np.eye(3) * max(noise.bias_instability, 1e-4) ** 2
+        source = "motionless end"
+    P = np.zeros((6, 6))
+    yaw_var = float(np.array([0.0, 0.0, 1.0]) @ R_end @ fwd.P[-1][0:3, 0:3] @ R_end.T @ np.array([0.0, 0.0, 1.0]))
+    P[0:3, 0:3] = R_end.T @ np.diag([tilt_var, tilt_var, yaw_var + np.radians(10.0) ** 2]) @ R_end  # world -> body
+    P[3:6, 3:6] = bias_P
+    return R_end, b_end, P, source
+
+
+def ahrs_attitude(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, noise: GyroNoise) -> np.ndarray:
+    """The gyro + accelerometer filter alone (still start, warm-up check and zero-rate updates as in
+    estimate_all), heading zero: (n, 3, 3) body -> world. The flow stage's tilt prior."""
+    segs = static_segments(t_ns, gyro, accel, min_duration_s=2.0)
+    init = initialise(t_ns, gyro, accel, None, segs)
+    psd, _ = warmup_bias_psd(init, noise)
+    noise = dataclasses.replace(noise, warmup_psd=psd)
+    P0 = np.diag([np.radians(1.0) ** 2] * 2 + [np.pi**2] + [max(noise.bias_instability, 1e-4) ** 2] * 3)
+    return run_filter(t_ns, gyro, accel, init.R0, init.bias, P0, noise, FilterConfig(use_flow=False), None,
+                      motionless_mask(t_ns, segs)).R
 
 
 def _entry(res) -> tuple:
@@ -59,7 +155,13 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                  peers: bool = True) -> tuple[dict, Initial, dict]:
     """All estimators over one record: {name: (q (n,4), bias (n,3), sigma_rpy (n,3) or None, P_att or None)};
     with ``peers`` also VQF and imufusion where installed."""
-    init = initialise(t_ns, gyro, accel, truth_q0)
+    segs = static_segments(t_ns, gyro, accel, min_duration_s=2.0)
+    still = motionless_mask(t_ns, segs)
+    init = initialise(t_ns, gyro, accel, truth_q0, segs)
+    psd, note = warmup_bias_psd(init, noise)
+    if note:
+        init.notes.append(note)
+        noise = dataclasses.replace(noise, warmup_psd=psd)
     out = {}
     q_imu = integrate_gyro(quat_from_matrix(init.R0), t_ns, gyro - init.bias)
     out["imu_only"] = (q_imu, np.tile(init.bias, (t_ns.size, 1)), None)
@@ -69,9 +171,17 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
     for name, cfg in (("ahrs", FilterConfig(use_flow=False)), ("fused", FilterConfig(use_flow=True))):
         if name == "fused" and flow is None:
             continue
-        res = run_filter(t_ns, gyro, accel, init.R0, init.bias, P0, noise, cfg, flow)
+        res = run_filter(t_ns, gyro, accel, init.R0, init.bias, P0, noise, cfg, flow, still)
         out[name] = _entry(res)
-        info[name] = {"flow_used": res.flow_used, "flow_rejected": res.flow_rejected, "accel_used": res.accel_used}
+        info[name] = {"flow_used": res.flow_used, "flow_rejected": res.flow_rejected, "accel_used": res.accel_used,
+                      "zero_rate_used": res.zero_rate_used}
+        if name == "fused":
+            R_end, b_end, P_end, source = final_prior(t_ns, gyro, accel, res, noise, segs)
+            bwd = run_backward(t_ns, gyro, accel, R_end, b_end, P_end, noise, cfg, flow, still)
+            out["fused_smoothed"] = _entry(combine_two_filters(res, bwd, cfg.accel_tilt_floor_rad))
+            info["fused_smoothed"] = {"backward_prior": source, "flow_used_backward": bwd.flow_used,
+                                      "flow_rejected_backward": bwd.flow_rejected, "accel_used_backward": bwd.accel_used,
+                                      "zero_rate_used_backward": bwd.zero_rate_used}
     out["imu_only"] = out["imu_only"] + (None,)
     if peers:
         from pipeline.estimation.peers import run_imufusion, run_vqf

@@ -42,10 +42,18 @@ def fused(tmp_path_factory):
 def test_flow_fusion_beats_gyro_integration_under_an_unknown_bias(fused):
     _, r = fused
     total = {k: v["rmse_deg"]["total"] for k, v in r["estimators"].items()}
-    assert set(total) == {"imu_only", "ahrs", "fused", "vqf", "imufusion"}
+    print({k: round(v, 2) for k, v in total.items()},
+          {k: v.get("nees_inside_95") for k, v in r["estimators"].items()})
+    assert set(total) == {"imu_only", "ahrs", "fused", "fused_smoothed", "vqf", "imufusion"}
     assert total["fused"] <= 0.25 * min(total["vqf"], total["imufusion"])  # and the best peer AHRS
     assert total["imu_only"] > 5.0  # the drift really hurts
-    assert total["fused"] <= 0.25 * total["imu_only"]  # measured 0.17 (seeds 8, 9: 0.19, 0.19)
+    assert total["fused"] <= 0.25 * total["imu_only"]  # measured 0.049
+    # The smoother beats the forward filter (measured 1.73 vs 1.95 deg).
+    assert total["fused_smoothed"] < total["fused"]
+    # Consistency: share of samples whose attitude NEES is inside its 95 % bound. Measured 0.82 (fused),
+    # 0.78 (smoothed), 0.77 (ahrs); the 0.90 is not reached on this flight (see the README).
+    nees = {k: r["estimators"][k]["nees_inside_95"] for k in ("ahrs", "fused", "fused_smoothed")}
+    assert min(nees.values()) >= 0.7, nees
     assert r["estimators"]["fused"]["rmse_deg"]["yaw"] < 0.5 * r["estimators"]["imu_only"]["rmse_deg"]["yaw"]
     assert r["filters"]["fused"]["flow_used"] > 100
 
@@ -53,7 +61,7 @@ def test_flow_fusion_beats_gyro_integration_under_an_unknown_bias(fused):
 def test_outputs_carry_every_estimator_with_units(fused):
     flight, r = fused
     t = pq.read_table(flight / "attitude.parquet")
-    assert set(t.column("estimator").to_pylist()) == {"imu_only", "ahrs", "fused", "vqf", "imufusion"}
+    assert set(t.column("estimator").to_pylist()) == {"imu_only", "ahrs", "fused", "fused_smoothed", "vqf", "imufusion"}
     assert t.schema.field("roll").metadata[b"unit"] == b"rad"
     q = np.stack([t.column(c).to_numpy() for c in ("qw", "qx", "qy", "qz")], axis=1)
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)

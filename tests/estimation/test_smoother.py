@@ -1,0 +1,92 @@
+"""Known-answer tests of the filter core: pre-integrated flow updates, time reversal, the two-filter
+smoother, the warm-up check of the still start."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from pipeline.estimation.eskf import FilterConfig, GyroNoise, run_filter
+from pipeline.estimation.fuse import Initial, bias_drift_rate, warmup_bias_psd
+from pipeline.estimation.smoother import combine_two_filters, reverse_flow, run_backward
+from pipeline.so3 import integrate_gyro
+
+NOISE = GyroNoise(2e-4, 3e-6, 4.8e-5, 100.0)
+BIAS = np.array([0.01, -0.02, 0.015])
+
+
+def _record(duration_s: float, seed: int = 1, flow_sigma_deg: float = 0.01):
+    """A tumbling IMU at 200 Hz with a constant gyro bias, and flow pairs every 50 ms from the truth."""
+    rng = np.random.default_rng(seed)
+    n = int(duration_s * 200)
+    t = (np.arange(n) * 5_000_000).astype(np.int64)
+    ts = t * 1e-9
+    w = np.stack([0.3 * np.sin(0.5 * ts), 0.2 * np.cos(0.3 * ts), 0.4 * np.sin(0.2 * ts)], axis=1)
+    R = Rotation.from_quat(integrate_gyro(np.array([1.0, 0, 0, 0]), t, w), scalar_first=True)
+    gyro = w + BIAS + rng.normal(0, NOISE.white * np.sqrt(200.0), (n, 3))
+    accel = R.inv().apply([0, 0, 9.80665]) + rng.normal(0, 0.02, (n, 3))
+    k0 = np.arange(0, n - 10, 10)
+    k1 = k0 + 10
+    noise = Rotation.from_rotvec(rng.normal(0, np.radians(flow_sigma_deg), (k0.size, 3)))
+    flow = {"t0_ns": t[k0], "t1_ns": t[k1], "rotvec": (R[k0].inv() * R[k1] * noise).as_rotvec(),
+            "cov": np.tile(np.eye(3) * np.radians(flow_sigma_deg) ** 2, (k0.size, 1, 1)), "ok": np.ones(k0.size, bool)}
+    return t, gyro, accel, R, flow
+
+
+def _rms_deg(R_true: Rotation, R_est: np.ndarray) -> float:
+    e = (R_true.inv() * Rotation.from_matrix(R_est)).as_rotvec()
+    return float(np.degrees(np.sqrt(np.mean(np.sum(e**2, axis=1)))))
+
+
+def test_reversed_flow_pairs_are_the_inverse_rotations_on_the_reversed_clock():
+    _, _, _, _, flow = _record(2.0)
+    rev = reverse_flow(flow)
+    np.testing.assert_array_equal(rev["t0_ns"], -flow["t1_ns"])
+    R = Rotation.from_rotvec(flow["rotvec"]) * Rotation.from_rotvec(rev["rotvec"])
+    assert np.abs(R.magnitude()).max() < 1e-12
+
+
+def test_precise_flow_for_ten_minutes_keeps_the_covariance_positive_definite():
+    """Relative-rotation updates 1e4 times more precise than the absolute attitude, never gated: the
+    pre-integrated update keeps P positive definite (the clone form went indefinite within a minute)."""
+    t, gyro, accel, R, flow = _record(600.0, flow_sigma_deg=0.005)
+    P0 = np.diag([np.radians(1.0) ** 2] * 3 + [0.02**2] * 3)
+    out = run_filter(t, gyro, accel, R[0].as_matrix(), np.zeros(3), P0, NOISE,
+                     FilterConfig(use_accel=False, flow_gate=1e12), flow)
+    assert np.linalg.eigvalsh(out.P[::500]).min() > 0
+    np.testing.assert_allclose(out.bias[-1], BIAS, atol=2e-4)
+    assert out.flow_rejected == 0
+    # Without gravity the absolute attitude only keeps its initial error: about 1 deg, never more.
+    assert _rms_deg(R, out.R) < 3.0
+
+
+def test_backward_pass_and_the_smoother_on_a_known_motion():
+    t, gyro, accel, R, flow = _record(60.0)
+    P0 = np.diag([np.radians(1.0) ** 2] * 3 + [0.02**2] * 3)
+    for cfg, limit in ((FilterConfig(use_flow=False), None), (FilterConfig(), 0.15)):
+        fwd = run_filter(t, gyro, accel, R[0].as_matrix(), np.zeros(3), P0, NOISE, cfg, flow)
+        bwd = run_backward(t, gyro, accel, R[-1].as_matrix(), np.zeros(3), P0, NOISE, cfg, flow)
+        sm = combine_two_filters(fwd, bwd, cfg.accel_tilt_floor_rad)
+        e_f, e_b, e_s = (_rms_deg(R, x.R) for x in (fwd, bwd, sm))
+        assert e_s < min(e_f, e_b), (e_f, e_b, e_s)
+        if limit is not None:
+            # With flow, the backward pass ends (at t = 0) with the bias it learnt.
+            np.testing.assert_allclose(bwd.bias[0], BIAS, atol=2e-4)
+            assert max(e_f, e_b) < limit
+        assert np.linalg.eigvalsh(sm.P[::100]).min() > 0
+
+
+def test_a_warm_up_drift_at_the_still_start_raises_the_bias_noise():
+    rng = np.random.default_rng(3)
+    n = 1600  # 8 s at 200 Hz
+    t = (np.arange(n) * 5_000_000).astype(np.int64)
+    white = rng.normal(0, NOISE.white * np.sqrt(200.0), (n, 3))
+    for slope, expect in ((0.0, False), (2.5e-4, True)):
+        gyro = white + BIAS + np.outer(t * 1e-9, [slope, 0.0, 0.0])
+        rate, sigma = bias_drift_rate(t, gyro)
+        assert abs(rate[0] - slope) < 4 * sigma[0] + 1e-12
+        init = Initial(np.eye(3), gyro.mean(axis=0), 8.0, "test", [], rate, sigma)
+        psd, note = warmup_bias_psd(init, NOISE)
+        assert (psd > 0) == expect and (note is not None) == expect
+        if expect:
+            assert "still start" in note and np.isclose(psd, rate[0] ** 2 * 60.0, rtol=0.2)
