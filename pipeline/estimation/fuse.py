@@ -142,8 +142,10 @@ def ahrs_attitude(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, noise: 
     psd, _ = warmup_bias_psd(init, noise)
     noise = dataclasses.replace(noise, warmup_psd=psd)
     P0 = np.diag([np.radians(1.0) ** 2] * 2 + [np.pi**2] + [max(noise.bias_instability, 1e-4) ** 2] * 3)
-    return run_filter(t_ns, gyro, accel, init.R0, init.bias, P0, noise, FilterConfig(use_flow=False), None,
-                      motionless_mask(t_ns, segs)).R
+    # No tilt floor here: the floor keeps gravity's weight up (right for consistency), while a prior
+    # for the flow's plane normal is best smooth (flow p99 error 0.052 deg with the floor, 0.05 bound).
+    cfg = FilterConfig(use_flow=False, accel_tilt_floor_rad=0.0)
+    return run_filter(t_ns, gyro, accel, init.R0, init.bias, P0, noise, cfg, None, motionless_mask(t_ns, segs)).R
 
 
 def _entry(res) -> tuple:
