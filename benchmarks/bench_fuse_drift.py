@@ -1,6 +1,7 @@
 """The fuse issue's scenario over several seeds: a consumer-MEMS flight with a gyro warm-up drift
 (up to 0.9 deg/s, time constant 40 s) that the still start cannot see, through ingest, flow and fuse.
-Prints each estimator's total-angle RMSE and the fused / imu_only and fused / best-peer ratios.
+Prints each estimator's total-angle RMSE, the fused / imu_only and fused / best-peer ratios, and the
+filters' share of samples with the attitude NEES inside its 95 % bound.
 
     python benchmarks/bench_fuse_drift.py [--duration 150] [--seeds 7 8 9] [--cache DIR]
 """
@@ -49,7 +50,9 @@ def main() -> None:
         tot = {k: v["rmse_deg"]["total"] for k, v in r["estimators"].items()}
         peer = min(tot.get("vqf", float("inf")), tot.get("imufusion", float("inf")))
         print(f"seed {seed}: " + ", ".join(f"{k} {v:.2f}" for k, v in tot.items())
-              + f" | fused/imu_only {tot['fused'] / tot['imu_only']:.2f}, fused/best peer {tot['fused'] / peer:.2f}")
+              + f" | fused/imu_only {tot['fused'] / tot['imu_only']:.2f}, fused/best peer {tot['fused'] / peer:.2f}"
+              + " | NEES inside 95 %: " + ", ".join(f"{k} {v['nees_inside_95']:.2f}" for k, v in r["estimators"].items()
+                                                  if "nees_inside_95" in v))
 
 
 if __name__ == "__main__":
