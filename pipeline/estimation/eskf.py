@@ -38,6 +38,8 @@ from pipeline.so3 import rotvec_to_matrix as _exp
 from pipeline.so3 import skew as _skew
 
 CHI2_3_999 = 16.266  # 99.9 % quantile of chi-square with 3 dof
+CHI2_2_999 = 13.816  # with 2 dof (the gravity direction: a unit vector)
+HUBER_K = 2.0  # Huber's threshold on the normalised gravity innovation [sigma]
 
 
 @dataclass(frozen=True)
@@ -81,6 +83,15 @@ class FilterConfig:
     # accelerations that last seconds are common to every update. The tilt covariance (world x, y) is
     # kept at or above it after each gravity update, as a Schmidt "consider" term would.
     accel_tilt_floor_rad: float = np.radians(0.4)
+    accel_gate: float = CHI2_2_999
+    # Innovation-based adaptation of the measurement noise (covariance matching, Mehra 1972): the
+    # normalised innovation squared per degree of freedom, averaged exponentially with these weights
+    # (~20 gravity updates = 2 s, ~50 flow pairs = 2.5 s), scales the nominal noise when above 1.
+    # Dynamic accelerations that pass the gates and flow errors beyond the fit's covariance then
+    # weigh less, and the filter's covariance follows what the data show. Never below nominal.
+    adaptive_noise: bool = True
+    adapt_weight_accel: float = 0.05
+    adapt_weight_flow: float = 0.02
     flow_gate: float = CHI2_3_999
     # The filter has no scale-factor state: a gyro scale error of this size makes its predicted
     # frame-to-frame rotation wrong in proportion to the rotation; added to the flow's covariance.
@@ -251,27 +262,55 @@ def _tilt_floor(R, P, floor2):
 
 
 @numba.njit(cache=True)
-def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, accel_sigma, H, tilt_floor2):
-    """The zero-rate and gravity measurements that waited for the open flow pair to close."""
+def _adapted_scale(d2_nominal, dof, ema, weight):
+    """New EMA of the per-dof NIS computed with the nominal noise, and the noise scale (>= 1) it implies."""
+    ema = (1.0 - weight) * ema + weight * d2_nominal / dof
+    return ema, max(1.0, ema)
+
+
+@numba.njit(cache=True)
+def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, accel_sigma, H, tilt_floor2,
+                   adapt, adapt_on, adapt_weight, accel_gate):
+    """The zero-rate and gravity measurements that waited for the open flow pair to close.
+    ``adapt`` holds [EMA of the gravity NIS per dof, its noise scale, sum of scales, updates]."""
     if pend_zr:
         H[:, :] = 0.0
         for i in range(3):
             H[i, 3 + i] = 1.0
         R, b, P, used, d2 = _update(R, b, P, pend_w - b, H, np.eye(3) * zr_var, 1e9)
+    used = False
     if pend_acc:
         fb = (R.T @ R_pend) @ pend_f  # the specific force's direction in the current body frame
         h = R.T @ np.array([0.0, 0.0, 1.0])
         H[:, :] = 0.0
         H[0:3, 0:3] = _skew(h)
-        R, b, P, used, d2 = _update(R, b, P, fb - h, H, np.eye(3) * accel_sigma**2, 1e9)
-        P = _tilt_floor(R, P, tilt_floor2)
-    return R, b, P
+        y = fb - h
+        C = P @ H.T
+        S0 = H @ C
+        scale = 1.0
+        if adapt_on:
+            d2n = y @ np.linalg.solve(S0 + np.eye(3) * accel_sigma**2, y)
+            adapt[0], scale = _adapted_scale(d2n, 2.0, adapt[0], adapt_weight)
+            # Huber: an innovation beyond HUBER_K sigma is down-weighted in proportion (its noise
+            # inflated by |r| / k), so the onset of an acceleration cannot kick the bias before the
+            # average has caught up.
+            r = np.sqrt(d2n / 2.0)
+            if r > HUBER_K and r / HUBER_K > scale:
+                scale = r / HUBER_K
+            adapt[1] = scale
+            adapt[2] += scale
+            adapt[3] += 1.0
+        R, b, P, used, d2 = _apply(R, b, P, y, C, S0 + np.eye(3) * (scale * accel_sigma**2), accel_gate)
+        if used:
+            P = _tilt_floor(R, P, tilt_floor2)
+    return R, b, P, used
 
 
 @numba.njit(cache=True)
 def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r, flow_cov, flow_ok,
          use_accel, use_flow, accel_sigma, accel_gate_g, accel_gate_rate, flow_gate, accel_every,
-         flow_scale_error, flow_floor, recover_after, recover_bias, still, q_white, tilt_floor2):
+         flow_scale_error, flow_floor, recover_after, recover_bias, still, q_white, tilt_floor2,
+         adapt_on, adapt_w_accel, adapt_w_flow, accel_gate):
     n = t_ns.shape[0]
     Rs = np.zeros((n, 3, 3))
     bs = np.zeros((n, 3))
@@ -307,6 +346,8 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
     R_pend = np.eye(3)
     S = np.zeros((8, 3, 3))
     H = np.zeros((3, 6))
+    adapt_acc = np.array([1.0, 1.0, 0.0, 0.0])  # EMA of NIS/dof, scale, sum of scales, count
+    adapt_flow = np.array([1.0, 1.0, 0.0, 0.0])
     Rs[0] = R
     bs[0] = b
     Ps[0] = P
@@ -342,10 +383,18 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
                     Rm = flow_cov[j] + np.eye(3) * (flow_floor**2 + (flow_scale_error * rot) ** 2)
                     JPJ = J @ Pbb0 @ J.T
                     Sy = JPJ + Sig + Rm
+                    Sy = 0.5 * (Sy + Sy.T)
                     C = np.zeros((6, 3))
                     C[0:3, :] = R01.T @ P0b @ J.T + JPJ + Sig
                     C[3:6, :] = Pbb0 @ J.T
-                    R, b, P, used, d2 = _apply(R, b, P, y, C, 0.5 * (Sy + Sy.T), flow_gate)
+                    if adapt_on:
+                        d2n = y @ np.linalg.solve(Sy, y)
+                        adapt_flow[0], scale = _adapted_scale(d2n, 3.0, adapt_flow[0], adapt_w_flow)
+                        adapt_flow[1] = scale
+                        adapt_flow[2] += scale
+                        adapt_flow[3] += 1.0
+                        Sy = Sy + (scale - 1.0) * Rm
+                    R, b, P, used, d2 = _apply(R, b, P, y, C, Sy, flow_gate)
                     if used:
                         n_flow_used += 1
                         rejected_run = 0
@@ -359,10 +408,11 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
                 pre_on = False
                 j += 1
                 if pend_acc or pend_zr:
-                    R, b, P = _apply_pending(R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend,
-                                             accel_sigma, H, tilt_floor2)
+                    R, b, P, used = _apply_pending(R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f,
+                                                   R_pend, accel_sigma, H, tilt_floor2, adapt_acc, adapt_on,
+                                                   adapt_w_accel, accel_gate)
                     n_zero_rate += pend_zr
-                    n_accel_used += pend_acc
+                    n_accel_used += used
                     pend_acc = False
                     pend_zr = False
             else:
@@ -402,16 +452,17 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
             still_n = 0
             acc_n = 0
         if not pre_on and (pend_acc or pend_zr):
-            R, b, P = _apply_pending(R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend, accel_sigma, H,
-                                     tilt_floor2)
+            R, b, P, used = _apply_pending(R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend,
+                                           accel_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate)
             n_zero_rate += pend_zr
-            n_accel_used += pend_acc
+            n_accel_used += used
             pend_acc = False
             pend_zr = False
         Rs[k + 1] = R
         bs[k + 1] = b
         Ps[k + 1] = P
-    return Rs, bs, Ps, n_flow_used, n_flow_rejected, n_accel_used, n_zero_rate
+    return (Rs, bs, Ps, n_flow_used, n_flow_rejected, n_accel_used, n_zero_rate,
+            adapt_acc[2] / max(adapt_acc[3], 1.0), adapt_flow[2] / max(adapt_flow[3], 1.0))
 
 
 @dataclass
@@ -423,6 +474,8 @@ class FilterOutput:
     flow_rejected: int
     accel_used: int
     zero_rate_used: int = 0
+    accel_noise_scale: float = 1.0  # mean adaptive scale of the gravity noise over its updates
+    flow_noise_scale: float = 1.0  # mean adaptive scale of the flow noise over its pairs
 
 
 def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.ndarray, b0: np.ndarray,
@@ -436,7 +489,7 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         flow = {"t0_ns": np.zeros(0, np.int64), "t1_ns": np.zeros(0, np.int64), "rotvec": np.zeros((0, 3)),
                 "cov": np.zeros((0, 3, 3)), "ok": np.zeros(0, bool)}
     order = np.argsort(flow["t0_ns"], kind="stable")
-    Rs, bs, Ps, fu, fr, au, zu = _run(
+    Rs, bs, Ps, fu, fr, au, zu, sa, sf = _run(
         np.ascontiguousarray(t_ns, dtype=np.int64), np.ascontiguousarray(gyro, dtype=np.float64),
         np.ascontiguousarray(accel, dtype=np.float64), np.ascontiguousarray(R0, dtype=np.float64),
         np.ascontiguousarray(b0, dtype=np.float64), np.ascontiguousarray(P0, dtype=np.float64),
@@ -449,5 +502,6 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         max(int(round(config.accel_window_s / max(np.median(np.diff(t_ns)) * 1e-9, 1e-6))), 1),
         float(config.flow_scale_error), float(config.flow_floor_rad), int(config.recover_after),
         float(config.recover_bias_rad_s), np.ascontiguousarray(still, dtype=np.int64), float(noise.white**2),
-        float(config.accel_tilt_floor_rad**2) if config.use_accel else 0.0)
-    return FilterOutput(Rs, bs, Ps, int(fu), int(fr), int(au), int(zu))
+        float(config.accel_tilt_floor_rad**2) if config.use_accel else 0.0, bool(config.adaptive_noise),
+        float(config.adapt_weight_accel), float(config.adapt_weight_flow), float(config.accel_gate))
+    return FilterOutput(Rs, bs, Ps, int(fu), int(fr), int(au), int(zu), float(sa), float(sf))

@@ -15,9 +15,11 @@ from pipeline.estimation.smoother import combine_two_filters, run_backward
 from pipeline.so3 import integrate_gyro, quat_from_matrix
 
 
-#: How long a warm-up drift seen during the still start is assumed to go on [s]: thermal time
-#: constants of small MEMS boards are 0.5-5 min; the drift rate times this is the change allowed for.
-WARMUP_TIME_S = 60.0
+#: The horizon [s] over which a warm-up drift seen during the still start sets the extra bias random
+#: walk: q = rate^2 * WARMUP_TIME_S (the walk moves by the drift of that time). A random walk has too
+#: much short-term freedom for a smooth drift: longer horizons let gravity errors move the bias (on
+#: three simulated warm-up flights 8-15 s was best; 60 s doubled the fused error), shorter ones lag it.
+WARMUP_TIME_S = 10.0
 
 
 @dataclass
@@ -176,7 +178,8 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
         res = run_filter(t_ns, gyro, accel, init.R0, init.bias, P0, noise, cfg, flow, still)
         out[name] = _entry(res)
         info[name] = {"flow_used": res.flow_used, "flow_rejected": res.flow_rejected, "accel_used": res.accel_used,
-                      "zero_rate_used": res.zero_rate_used}
+                      "zero_rate_used": res.zero_rate_used,
+                      "mean_noise_scale": {"accel": round(res.accel_noise_scale, 3), "flow": round(res.flow_noise_scale, 3)}}
         if name == "fused":
             R_end, b_end, P_end, source = final_prior(t_ns, gyro, accel, res, noise, segs)
             bwd = run_backward(t_ns, gyro, accel, R_end, b_end, P_end, noise, cfg, flow, still)

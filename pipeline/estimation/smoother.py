@@ -57,7 +57,7 @@ def run_backward(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R_end: n
     P[:, 0:3, 3:6] *= -1.0
     P[:, 3:6, 0:3] *= -1.0
     return FilterOutput(res.R[::-1].copy(), -res.bias[::-1], P, res.flow_used, res.flow_rejected, res.accel_used,
-                        res.zero_rate_used)
+                        res.zero_rate_used, res.accel_noise_scale, res.flow_noise_scale)
 
 
 def combine_two_filters(fwd: FilterOutput, bwd: FilterOutput, tilt_floor_rad: float = 0.0) -> FilterOutput:

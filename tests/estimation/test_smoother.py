@@ -7,7 +7,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.estimation.eskf import FilterConfig, GyroNoise, run_filter
-from pipeline.estimation.fuse import Initial, bias_drift_rate, warmup_bias_psd
+from pipeline.estimation.fuse import WARMUP_TIME_S, Initial, bias_drift_rate, warmup_bias_psd
 from pipeline.estimation.smoother import combine_two_filters, reverse_flow, run_backward
 from pipeline.so3 import integrate_gyro
 
@@ -89,4 +89,4 @@ def test_a_warm_up_drift_at_the_still_start_raises_the_bias_noise():
         psd, note = warmup_bias_psd(init, NOISE)
         assert (psd > 0) == expect and (note is not None) == expect
         if expect:
-            assert "still start" in note and np.isclose(psd, rate[0] ** 2 * 60.0, rtol=0.2)
+            assert "still start" in note and np.isclose(psd, rate[0] ** 2 * WARMUP_TIME_S, rtol=0.2)
