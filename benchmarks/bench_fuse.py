@@ -52,11 +52,14 @@ def main() -> None:
     from pipeline.estimation.smoother import combine_two_filters, run_backward
 
     cfg = FilterConfig()
-    t0 = time.perf_counter()
-    fwd = run_filter(T, G, A, np.eye(3), np.zeros(3), P0, noise, cfg, flow)
-    bwd = run_backward(T, G, A, fwd.R[-1], fwd.bias[-1], P0, noise, cfg, flow)
-    combine_two_filters(fwd, bwd, cfg.accel_tilt_floor_rad)
-    print(f"  {'fused_smoothed (fwd+bwd+comb.)':30s} {T.size / (time.perf_counter() - t0) / 1e6:6.2f} M samples/s")
+    best = 0.0
+    for _ in range(2):  # the first call also loads the compiled combination helpers
+        t0 = time.perf_counter()
+        fwd = run_filter(T, G, A, np.eye(3), np.zeros(3), P0, noise, cfg, flow)
+        bwd = run_backward(T, G, A, fwd.R[-1], fwd.bias[-1], P0, noise, cfg, flow)
+        combine_two_filters(fwd, bwd, cfg.accel_tilt_floor_rad)
+        best = max(best, T.size / (time.perf_counter() - t0))
+    print(f"  {'fused_smoothed (fwd+bwd+comb.)':30s} {best / 1e6:6.2f} M samples/s")
     from pipeline.estimation.peers import run_imufusion, run_vqf
 
     for name, fn in (("vqf (peer)", run_vqf), ("imufusion (peer)", run_imufusion)):

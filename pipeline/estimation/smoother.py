@@ -24,10 +24,11 @@ is -R01 n: covariance R01 C R01^T.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, run_filter
+from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, _exp, _log, run_filter
 
 
 UNKNOWN_HEADING_VAR = 1e4  # [rad^2]: no heading information (1e8 times a 1-deg variance)
@@ -60,11 +61,29 @@ def run_backward(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R_end: n
                         res.zero_rate_used, res.accel_noise_scale, res.flow_noise_scale)
 
 
+@numba.njit(cache=True)
+def _relative_rotvecs(Ra, Rb):
+    """log(Ra^T Rb) for each sample (n, 3): scipy's Rotation costs ~1 us a sample for this."""
+    out = np.empty((Ra.shape[0], 3))
+    for k in range(Ra.shape[0]):
+        out[k] = _log(Ra[k].T @ Rb[k])
+    return out
+
+
+@numba.njit(cache=True)
+def _times_exp(R, v):
+    """R exp([v]x) for each sample."""
+    out = np.empty_like(R)
+    for k in range(R.shape[0]):
+        out[k] = R[k] @ _exp(v[k])
+    return out
+
+
 def combine_two_filters(fwd: FilterOutput, bwd: FilterOutput, tilt_floor_rad: float = 0.0) -> FilterOutput:
     """The covariance-weighted combination of a forward and a backward estimate at every sample.
     ``tilt_floor_rad``: the filters' floor on the tilt sigma (FilterConfig.accel_tilt_floor_rad), an
     error common to both passes that their combination cannot average away: kept in the result."""
-    d = np.concatenate([(Rotation.from_matrix(fwd.R).inv() * Rotation.from_matrix(bwd.R)).as_rotvec(),
+    d = np.concatenate([_relative_rotvecs(np.ascontiguousarray(fwd.R), np.ascontiguousarray(bwd.R)),
                         bwd.bias - fwd.bias], axis=1)
     # The backward pass's heading is the forward's end heading carried back by the gyro and the flow:
     # no heading information of its own. Its variance about world up (u = R_b^T e_z in its body axes)
@@ -80,7 +99,7 @@ def combine_two_filters(fwd: FilterOutput, bwd: FilterOutput, tilt_floor_rad: fl
     dx = np.einsum("nij,nj->ni", K, d)
     P = fwd.P - K @ fwd.P
     P = 0.5 * (P + np.swapaxes(P, 1, 2))
-    R = (Rotation.from_matrix(fwd.R) * Rotation.from_rotvec(dx[:, 0:3])).as_matrix()
+    R = _times_exp(np.ascontiguousarray(fwd.R), np.ascontiguousarray(dx[:, 0:3]))
     if tilt_floor_rad > 0:
         Pw = R @ P[:, 0:3, 0:3] @ np.swapaxes(R, 1, 2)
         D = np.zeros_like(Pw)
