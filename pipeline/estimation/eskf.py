@@ -39,6 +39,7 @@ from pipeline.so3 import skew as _skew
 
 CHI2_3_999 = 16.266  # 99.9 % quantile of chi-square with 3 dof
 CHI2_2_999 = 13.816  # with 2 dof (the gravity direction: a unit vector)
+CHANGE_WINDOWS = 5  # gravity windows in the steadiness test's reference (0.5 s at 0.1-s windows)
 HUBER_K = 2.0  # Huber's threshold on the normalised gravity innovation [sigma]
 
 
@@ -84,6 +85,9 @@ class FilterConfig:
     # kept at or above it after each gravity update, as a Schmidt "consider" term would.
     accel_tilt_floor_rad: float = np.radians(0.4)
     accel_gate: float = CHI2_2_999
+    # Largest change of the specific force's world-frame direction between two windows for gravity
+    # to be used [rad] (an acceleration starting, ending or turning moves it; gravity does not).
+    accel_change_gate_rad: float = np.radians(2.0)
     # Innovation-based adaptation of the measurement noise (covariance matching, Mehra 1972): the
     # normalised innovation squared per degree of freedom, averaged exponentially with these weights
     # (~20 gravity updates = 2 s, ~50 flow pairs = 2.5 s), scales the nominal noise when above 1.
@@ -310,7 +314,7 @@ def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, a
 def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r, flow_cov, flow_ok,
          use_accel, use_flow, accel_sigma, accel_gate_g, accel_gate_rate, flow_gate, accel_every,
          flow_scale_error, flow_floor, recover_after, recover_bias, still, q_white, tilt_floor2,
-         adapt_on, adapt_w_accel, adapt_w_flow, accel_gate):
+         adapt_on, adapt_w_accel, adapt_w_flow, accel_gate, accel_change_gate):
     n = t_ns.shape[0]
     Rs = np.zeros((n, 3, 3))
     bs = np.zeros((n, 3))
@@ -347,6 +351,10 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
     S = np.zeros((8, 3, 3))
     H = np.zeros((3, 6))
     adapt_acc = np.array([1.0, 1.0, 0.0, 0.0])  # EMA of NIS/dof, scale, sum of scales, count
+    fw_ring = np.zeros((CHANGE_WINDOWS, 3))  # the last windows' specific-force directions (world frame)
+    ring_i = 0
+    ring_n = 0
+    cos_change_gate = np.cos(accel_change_gate)
     adapt_flow = np.array([1.0, 1.0, 0.0, 0.0])
     Rs[0] = R
     bs[0] = b
@@ -443,7 +451,18 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
                 pend_zr = True
             fn = np.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
             wn = np.sqrt(np.sum((w_b - b) ** 2))
-            if abs(fn - GRAVITY) < accel_gate_g * GRAVITY and wn < accel_gate_rate:
+            # Gravity is fixed in the world: a specific-force direction that moved in the world frame
+            # since the last window (the body's rotation taken out by the gyro) is an acceleration.
+            fw = R @ (f / fn)
+            # Against the mean of the last CHANGE_WINDOWS windows: a half-second baseline sees an
+            # acceleration begin or end while the vibration left in each window averages down.
+            ref = fw_ring.sum(axis=0)
+            nr = np.sqrt(ref[0] * ref[0] + ref[1] * ref[1] + ref[2] * ref[2])
+            steady = ring_n >= fw_ring.shape[0] and (fw[0] * ref[0] + fw[1] * ref[1] + fw[2] * ref[2]) > cos_change_gate * nr
+            fw_ring[ring_i] = fw
+            ring_i = (ring_i + 1) % fw_ring.shape[0]
+            ring_n += 1
+            if abs(fn - GRAVITY) < accel_gate_g * GRAVITY and wn < accel_gate_rate and steady:
                 pend_f[:] = f / fn
                 R_pend[:, :] = R
                 pend_acc = True
@@ -503,5 +522,6 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         float(config.flow_scale_error), float(config.flow_floor_rad), int(config.recover_after),
         float(config.recover_bias_rad_s), np.ascontiguousarray(still, dtype=np.int64), float(noise.white**2),
         float(config.accel_tilt_floor_rad**2) if config.use_accel else 0.0, bool(config.adaptive_noise),
-        float(config.adapt_weight_accel), float(config.adapt_weight_flow), float(config.accel_gate))
+        float(config.adapt_weight_accel), float(config.adapt_weight_flow), float(config.accel_gate),
+        float(config.accel_change_gate_rad))
     return FilterOutput(Rs, bs, Ps, int(fu), int(fr), int(au), int(zu), float(sa), float(sf))

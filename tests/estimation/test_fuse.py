@@ -47,13 +47,13 @@ def test_flow_fusion_beats_gyro_integration_under_an_unknown_bias(fused):
     assert set(total) == {"imu_only", "ahrs", "fused", "fused_smoothed", "vqf", "imufusion"}
     assert total["fused"] <= 0.25 * min(total["vqf"], total["imufusion"])  # and the best peer AHRS
     assert total["imu_only"] > 5.0  # the drift really hurts
-    assert total["fused"] <= 0.1 * total["imu_only"]  # measured 0.04
-    # The smoother beats the forward filter (measured 1.41 vs 1.56 deg).
+    assert total["fused"] <= 0.1 * total["imu_only"]  # measured 0.035
+    # The smoother beats the forward filter (measured 1.37 vs 1.41 deg).
     assert total["fused_smoothed"] < total["fused"]
-    # Consistency: share of samples whose attitude NEES is inside its 95 % bound. Measured 0.87 (fused),
-    # 0.84 (smoothed), 0.77 (ahrs); the issue's 0.90 is not reached on this flight (see the README).
+    # Consistency: share of samples whose attitude NEES is inside its 95 % bound; the issue asks 0.9.
+    # Measured 0.99 (fused), 0.92 (smoothed), 0.81 (ahrs, whose heading has no reference at all).
     nees = {k: r["estimators"][k]["nees_inside_95"] for k in ("ahrs", "fused", "fused_smoothed")}
-    assert min(nees.values()) >= 0.7, nees
+    assert nees["fused"] >= 0.9 and nees["fused_smoothed"] >= 0.9 and nees["ahrs"] >= 0.75, nees
     assert r["estimators"]["fused"]["rmse_deg"]["yaw"] < 0.5 * r["estimators"]["imu_only"]["rmse_deg"]["yaw"]
     assert r["filters"]["fused"]["flow_used"] > 100
 
