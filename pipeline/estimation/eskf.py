@@ -1,5 +1,5 @@
-"""Error-state Kalman filter for attitude and gyro bias, corrected by accelerometer gravity and by
-optical-flow relative rotations (stochastic cloning).
+"""Error-state Kalman filter for attitude and gyro bias, corrected by accelerometer gravity, by
+zero-rate readings while motionless and by optical-flow relative rotations (pre-integrated).
 
 Nominal state: quaternion q (body -> world, w x y z) and gyro bias b. Error state (right / body
 frame): R_true = R exp([dtheta]x), b_true = b + db.
@@ -22,6 +22,12 @@ Process noise comes from the Allan terms: N as angle random walk (var N^2 dt on 
 random walk (K^2 dt), and B as a Gauss-Markov bias of correlation time T whose short-term random-walk
 strength 2 sigma_B^2 / T is added to K^2 (sigma_B = 0.664 B / 0.618, the GM whose ADEV peak equals B's
 plateau); discretised with each step's own dt, so irregular sampling is handled.
+
+Measurement noise: gravity's and the flow's nominal noise adapt to the innovations (covariance
+matching, never below nominal; Huber down-weighting for single gravity outliers). Gravity is used
+only when |f| is near g, the body turns slowly, and the specific force's world-frame direction is
+steady over the last half second; its tilt information is floored (a consider-style bound for the
+accelerometer bias and sustained accelerations no filter state represents).
 
 The loop is inherent (each step depends on the last) and runs in numba.
 """
@@ -85,8 +91,10 @@ class FilterConfig:
     # kept at or above it after each gravity update, as a Schmidt "consider" term would.
     accel_tilt_floor_rad: float = np.radians(0.4)
     accel_gate: float = CHI2_2_999
-    # Largest change of the specific force's world-frame direction between two windows for gravity
-    # to be used [rad] (an acceleration starting, ending or turning moves it; gravity does not).
+    # Largest angle between a window's specific-force direction in the world frame and the mean of
+    # the last CHANGE_WINDOWS windows for gravity to be used [rad]: an acceleration beginning, ending
+    # or turning moves it, gravity does not. 2 deg passes the vibration left in 0.1-s windows
+    # (1-1.5 deg was tried: more consistent forward filter, fewer gravity updates, worse smoother).
     accel_change_gate_rad: float = np.radians(2.0)
     # Innovation-based adaptation of the measurement noise (covariance matching, Mehra 1972): the
     # normalised innovation squared per degree of freedom, averaged exponentially with these weights
@@ -481,7 +489,8 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
         bs[k + 1] = b
         Ps[k + 1] = P
     return (Rs, bs, Ps, n_flow_used, n_flow_rejected, n_accel_used, n_zero_rate,
-            adapt_acc[2] / max(adapt_acc[3], 1.0), adapt_flow[2] / max(adapt_flow[3], 1.0))
+            adapt_acc[2] / adapt_acc[3] if adapt_acc[3] > 0 else 1.0,
+            adapt_flow[2] / adapt_flow[3] if adapt_flow[3] > 0 else 1.0)
 
 
 @dataclass

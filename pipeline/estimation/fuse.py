@@ -179,7 +179,9 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
         out[name] = _entry(res)
         info[name] = {"flow_used": res.flow_used, "flow_rejected": res.flow_rejected, "accel_used": res.accel_used,
                       "zero_rate_used": res.zero_rate_used,
-                      "mean_noise_scale": {"accel": round(res.accel_noise_scale, 3), "flow": round(res.flow_noise_scale, 3)}}
+                      "mean_noise_scale": {"accel": round(res.accel_noise_scale, 3)}}
+        if cfg.use_flow:
+            info[name]["mean_noise_scale"]["flow"] = round(res.flow_noise_scale, 3)
         if name == "fused":
             R_end, b_end, P_end, source = final_prior(t_ns, gyro, accel, res, noise, segs)
             bwd = run_backward(t_ns, gyro, accel, R_end, b_end, P_end, noise, cfg, flow, still)
