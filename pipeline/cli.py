@@ -286,12 +286,13 @@ def fuse(
     out.print(f"heading  from {r['initialisation']['heading']}; still start {r['initialisation']['static_start_s']:.1f} s")
     if r["estimators"]:
         table = Table(show_header=True, header_style="bold")
-        for col in ("estimator", "roll", "pitch", "yaw", "total", "max total", "NEES in 95 %"):
+        for col in ("estimator", "roll", "pitch", "yaw", "tilt", "total", "max total", "NEES in 95 %"):
             table.add_column(col, justify="right")
         for name, m in r["estimators"].items():
             e = m["rmse_deg"]
             nees = m.get("nees_inside_95")
-            table.add_row(name, f"{e['roll']:.3f}", f"{e['pitch']:.3f}", f"{e['yaw']:.3f}", f"{e['total']:.3f}",
+            table.add_row(name, f"{e['roll']:.3f}", f"{e['pitch']:.3f}", f"{e['yaw']:.3f}", f"{e.get('tilt', float('nan')):.3f}",
+                          f"{e['total']:.3f}",
                           f"{m['max_deg']['total']:.3f}", "-" if nees is None else f"{100 * nees:.0f} %")
         out.print("RMSE against truth \\[deg]:")
         out.print(table)

@@ -14,13 +14,18 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.errors import FlightfuseError
 from pipeline.estimation.noise import NoiseRequest, resolve
-from pipeline.estimation.fuse import estimate_all, metrics
+from pipeline.estimation.fuse import estimate_all, initialise, metrics, truth_alignment
 from pipeline.so3 import interpolate_quaternions
 from pipeline.tables import write_json, write_table
 from stages.common import file_digest, flight_key, is_current, load_params, prune, run_flights, run_stage, write_key
 
 ATT_UNITS = {"t_ns": "ns", "roll": "rad", "pitch": "rad", "yaw": "rad", "bias_x": "rad/s", "bias_y": "rad/s",
              "bias_z": "rad/s", "sigma_roll": "rad", "sigma_pitch": "rad", "sigma_yaw": "rad"}
+
+
+#: Truth axes differing from the IMU's by more than this [deg] are rotated onto them before the
+#: metrics (simulated truth is in the IMU's axes: 0.01-0.05 deg is what the rate fit then finds).
+ALIGN_MIN_DEG = 0.5
 
 
 def noise_request(noise_file: Path | None = None, datasheet: str | None = None,
@@ -62,7 +67,18 @@ def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None
                 "cov": fl[[f"cov_{i}{j}" for i in "xyz" for j in "xyz"]].to_numpy().reshape(-1, 3, 3),
                 "ok": fl["ok"].to_numpy()}
     truth = pq.read_table(flight / "truth.parquet").to_pandas() if (flight / "truth.parquet").exists() else None
-    q0 = truth[["qw", "qx", "qy", "qz"]].to_numpy()[0] if truth is not None else None
+    alignment = None
+    if truth is not None:
+        t_truth, q_truth = truth["t_ns"].to_numpy(), truth[["qw", "qx", "qy", "qz"]].to_numpy()
+        # Motion capture tracks a marker body whose axes are set by hand: express the truth in the
+        # IMU's axes when the angular rates say they differ (more than ALIGN_MIN_DEG).
+        R_al, angle, used = truth_alignment(t_truth, q_truth, t, g, initialise(t, g, a, None).bias)
+        applied = angle > ALIGN_MIN_DEG
+        if applied:
+            q_truth = (Rotation.from_quat(q_truth, scalar_first=True) * Rotation.from_matrix(R_al).inv()).as_quat(
+                scalar_first=True)
+        alignment = {"angle_deg": round(angle, 3), "rate_samples": used, "applied": bool(applied)}
+    q0 = q_truth[0] if truth is not None else None
     est, init, info = estimate_all(t, g, a, noise, flow, q0)
 
     cols: dict[str, list] = {}
@@ -104,10 +120,11 @@ def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None
         fallbacks.append({"what": "no ground truth", "fallback": "heading starts at zero; no error metrics"})
     result["fallbacks"] = fallbacks
     if truth is not None:
-        m, q_true = interpolate_quaternions(truth["t_ns"].to_numpy(), truth[["qw", "qx", "qy", "qz"]].to_numpy(), t)
+        m, q_true = interpolate_quaternions(t_truth, q_truth, t)
         for name, (q, _, _, P) in est.items():
             result["estimators"][name] = metrics(t[m], q[m], q_true, P[m] if P is not None else None)
         result["truth"] = "truth.parquet"
+        result["truth_alignment"] = alignment
     else:
         result["truth"] = None
         result["notes"] = result.get("notes", []) + ["no ground truth: no error metrics; compare the estimators"]

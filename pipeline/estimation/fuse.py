@@ -215,17 +215,49 @@ def euler_errors(q_est: np.ndarray, q_true: np.ndarray) -> np.ndarray:
     return (e + np.pi) % (2 * np.pi) - np.pi
 
 
+def tilt_errors(q_est: np.ndarray, q_true: np.ndarray) -> np.ndarray:
+    """Inclination error [rad]: the angle between the estimated and the true vertical in the body
+    frame, independent of heading (the figure AHRS papers report against motion capture, e.g. VQF's
+    "inclination error" on BROAD)."""
+    up_e = Rotation.from_quat(q_est, scalar_first=True).inv().apply([0.0, 0.0, 1.0])
+    up_t = Rotation.from_quat(q_true, scalar_first=True).inv().apply([0.0, 0.0, 1.0])
+    return np.arccos(np.clip(np.sum(up_e * up_t, axis=1), -1.0, 1.0))
+
+
+def truth_alignment(t_truth_ns: np.ndarray, q_truth: np.ndarray, t_ns: np.ndarray, gyro: np.ndarray,
+                    bias: np.ndarray) -> tuple[np.ndarray, float, int]:
+    """The constant rotation R (truth body axes -> IMU axes) that best maps the truth's body rates onto
+    the bias-corrected gyro's (Kabsch, scipy's align_vectors), its angle [deg] and the number of rate
+    samples used. Motion capture tracks a marker body whose axes are set by hand, not the IMU's."""
+    tt = np.asarray(t_truth_ns, dtype=np.int64)
+    if tt.size < 10:
+        return np.eye(3), 0.0, 0
+    Rt = Rotation.from_quat(q_truth, scalar_first=True)
+    dt = np.diff(tt) * 1e-9
+    ok = dt > 0
+    w_truth = (Rt[:-1].inv() * Rt[1:]).as_rotvec()[ok] / dt[ok, None]  # body rates between samples
+    tm = (tt[:-1] + np.diff(tt) // 2)[ok]
+    w_imu = np.stack([np.interp(tm, t_ns, gyro[:, i] - bias[i]) for i in range(3)], axis=1)
+    use = np.linalg.norm(w_truth, axis=1) > 0.2  # rotations well above the gyro noise
+    if use.sum() < 10:
+        return np.eye(3), 0.0, int(use.sum())
+    R, _ = Rotation.align_vectors(w_imu[use], w_truth[use])
+    return R.as_matrix(), float(np.degrees(R.magnitude())), int(use.sum())
+
+
 def metrics(t_ns, q_est, q_true, P_att=None) -> dict:
     e_rpy = np.degrees(euler_errors(q_est, q_true))
     e_vec = attitude_errors(q_est, q_true)
     total = np.degrees(np.linalg.norm(e_vec, axis=1))
+    tilt = np.degrees(tilt_errors(q_est, q_true))
     minutes = (t_ns - t_ns[0]) * 1e-9 / 60.0
     drift = float(np.polyfit(minutes, e_rpy[:, 2], 1)[0]) if t_ns.size > 2 else float("nan")
     m = {
         "rmse_deg": {"roll": float(np.sqrt(np.mean(e_rpy[:, 0] ** 2))), "pitch": float(np.sqrt(np.mean(e_rpy[:, 1] ** 2))),
-                     "yaw": float(np.sqrt(np.mean(e_rpy[:, 2] ** 2))), "total": float(np.sqrt(np.mean(total**2)))},
+                     "yaw": float(np.sqrt(np.mean(e_rpy[:, 2] ** 2))), "total": float(np.sqrt(np.mean(total**2))),
+                     "tilt": float(np.sqrt(np.mean(tilt**2)))},
         "max_deg": {"roll": float(np.abs(e_rpy[:, 0]).max()), "pitch": float(np.abs(e_rpy[:, 1]).max()),
-                    "yaw": float(np.abs(e_rpy[:, 2]).max()), "total": float(total.max())},
+                    "yaw": float(np.abs(e_rpy[:, 2]).max()), "total": float(total.max()), "tilt": float(tilt.max())},
         "heading_drift_deg_per_min": drift,
     }
     if P_att is not None:

@@ -42,11 +42,11 @@ def metrics_table(metrics: dict) -> str:
     for name, m in metrics.get("estimators", {}).items():
         r, mx = m["rmse_deg"], m["max_deg"]
         nees = m.get("nees_inside_95")
-        rows.append([name, r["roll"], r["pitch"], r["yaw"], r["total"], mx["total"], m["heading_drift_deg_per_min"],
+        rows.append([name, r["roll"], r["pitch"], r["yaw"], r.get("tilt"), r["total"], mx["total"], m["heading_drift_deg_per_min"],
                      m.get("nees_mean"), None if nees is None else f"{100 * nees:.0f} %"])
     if not rows:
         return "<p class='note'>No ground truth: no error metrics (the estimators are compared in the plots).</p>"
-    return table(["estimator", "RMSE roll", "RMSE pitch", "RMSE yaw", "RMSE total", "max total",
+    return table(["estimator", "RMSE roll", "RMSE pitch", "RMSE yaw", "RMSE tilt", "RMSE total", "max total",
                   "heading drift [deg/min]", "NEES mean", "NEES inside 95 %"], rows)
 
 
