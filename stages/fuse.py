@@ -71,13 +71,14 @@ def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None
     if truth is not None:
         t_truth, q_truth = truth["t_ns"].to_numpy(), truth[["qw", "qx", "qy", "qz"]].to_numpy()
         # Motion capture tracks a marker body whose axes are set by hand: express the truth in the
-        # IMU's axes when the angular rates say they differ (more than ALIGN_MIN_DEG).
-        R_al, angle, used = truth_alignment(t_truth, q_truth, t, g, initialise(t, g, a, None).bias)
-        applied = angle > ALIGN_MIN_DEG
+        # IMU's axes when the angular rates say they differ (by more than ALIGN_MIN_DEG and 4 sigma).
+        R_al, angle, used, sigma = truth_alignment(t_truth, q_truth, t, g, initialise(t, g, a, None).bias)
+        applied = angle > max(ALIGN_MIN_DEG, 4.0 * sigma)
         if applied:
             q_truth = (Rotation.from_quat(q_truth, scalar_first=True) * Rotation.from_matrix(R_al).inv()).as_quat(
                 scalar_first=True)
-        alignment = {"angle_deg": round(angle, 3), "rate_samples": used, "applied": bool(applied)}
+        alignment = {"angle_deg": round(angle, 3), "sigma_deg": round(sigma, 3), "rate_samples": used,
+                     "applied": bool(applied)}
     q0 = q_truth[0] if truth is not None else None
     est, init, info = estimate_all(t, g, a, noise, flow, q0)
 

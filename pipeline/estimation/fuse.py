@@ -7,6 +7,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.ndimage import uniform_filter1d
 from scipy.spatial.transform import Rotation
 
 from pipeline.calib.static_segments import static_segments
@@ -225,24 +226,35 @@ def tilt_errors(q_est: np.ndarray, q_true: np.ndarray) -> np.ndarray:
 
 
 def truth_alignment(t_truth_ns: np.ndarray, q_truth: np.ndarray, t_ns: np.ndarray, gyro: np.ndarray,
-                    bias: np.ndarray) -> tuple[np.ndarray, float, int]:
+                    bias: np.ndarray) -> tuple[np.ndarray, float, int, float]:
     """The constant rotation R (truth body axes -> IMU axes) that best maps the truth's body rates onto
-    the bias-corrected gyro's (Kabsch, scipy's align_vectors), its angle [deg] and the number of rate
-    samples used. Motion capture tracks a marker body whose axes are set by hand, not the IMU's."""
+    the bias-corrected gyro's (Kabsch, scipy's align_vectors, on high-passed rates), its angle [deg],
+    the number of rate samples used and the angle's standard error [deg]. Motion capture tracks a marker body whose axes are set by hand, not the IMU's."""
     tt = np.asarray(t_truth_ns, dtype=np.int64)
     if tt.size < 10:
-        return np.eye(3), 0.0, 0
+        return np.eye(3), 0.0, 0, float("inf")
     Rt = Rotation.from_quat(q_truth, scalar_first=True)
     dt = np.diff(tt) * 1e-9
     ok = dt > 0
     w_truth = (Rt[:-1].inv() * Rt[1:]).as_rotvec()[ok] / dt[ok, None]  # body rates between samples
     tm = (tt[:-1] + np.diff(tt) // 2)[ok]
     w_imu = np.stack([np.interp(tm, t_ns, gyro[:, i] - bias[i]) for i in range(3)], axis=1)
-    use = np.linalg.norm(w_truth, axis=1) > 0.2  # rotations well above the gyro noise
-    if use.sum() < 10:
-        return np.eye(3), 0.0, int(use.sum())
+    # High-pass both (a centred 10-s mean removed): a bias that drifts after the still start would
+    # otherwise read as a rotation of the axes (1.1 deg on a simulated warm-up flight).
+    rate = 1e9 / float(np.median(np.diff(tm)))
+    win = max(int(round(10.0 * rate)), 3)
+    w_truth = w_truth - uniform_filter1d(w_truth, win, axis=0, mode="nearest")
+    w_imu = w_imu - uniform_filter1d(w_imu, win, axis=0, mode="nearest")
+    use = np.linalg.norm(w_truth, axis=1) > 0.05  # rotations well above the gyro noise
+    if use.sum() < 100:  # not enough rotation to tell the axes apart
+        return np.eye(3), 0.0, int(use.sum()), float("inf")
     R, _ = Rotation.align_vectors(w_imu[use], w_truth[use])
-    return R.as_matrix(), float(np.degrees(R.magnitude())), int(use.sum())
+    # Its standard error: residual variance over the rates' excitation, sum(|w|^2 I - w w^T).
+    wt = w_truth[use]
+    res = w_imu[use] - R.apply(wt)
+    excitation = np.sum(wt**2) * np.eye(3) - wt.T @ wt
+    sigma = np.sqrt(np.mean(res**2) * np.linalg.eigvalsh(np.linalg.inv(excitation)).max())
+    return R.as_matrix(), float(np.degrees(R.magnitude())), int(use.sum()), float(np.degrees(sigma))
 
 
 def metrics(t_ns, q_est, q_true, P_att=None) -> dict:

@@ -30,14 +30,17 @@ def test_truth_in_other_axes_is_aligned_by_the_angular_rates():
     w = np.stack([0.8 * np.sin(1.1 * ts), 0.6 * np.cos(0.7 * ts), 0.9 * np.sin(0.4 * ts + 1)], axis=1)
     R_imu = Rotation.from_quat(integrate_gyro(np.array([1.0, 0, 0, 0]), t, w), scalar_first=True)
     bias = np.array([0.01, -0.005, 0.02])
-    gyro = w + bias + rng.normal(0, 0.003, w.shape)
+    # A bias that drifts by 0.5 deg/s after the still start must not read as an axis rotation.
+    drift = np.radians(0.5) * (1 - np.exp(-ts / 10.0))[:, None] * np.array([1.0, -1.0, 0.5])
+    gyro = w + bias + drift + rng.normal(0, 0.003, w.shape)
     R_al = Rotation.from_rotvec(np.radians([3.0, -2.0, 1.5]))  # truth body axes -> IMU axes
     k = np.arange(0, n, 2)  # truth at 100 Hz
     q_truth = (R_imu[k] * R_al).as_quat(scalar_first=True)  # the marker body's attitude
-    R, angle, used = truth_alignment(t[k], q_truth, t, gyro, bias)
+    R, angle, used, sigma = truth_alignment(t[k], q_truth, t, gyro, bias)
+    assert sigma < 0.05
     assert used > 1000
     assert abs(angle - np.degrees(R_al.magnitude())) < 0.1
     assert np.degrees((Rotation.from_matrix(R) * R_al.inv()).magnitude()) < 0.1
     # Already in the IMU's axes: a few hundredths of a degree, below the 0.5-deg threshold for applying it.
-    _, angle0, _ = truth_alignment(t[k], R_imu[k].as_quat(scalar_first=True), t, gyro, bias)
+    _, angle0, _, _ = truth_alignment(t[k], R_imu[k].as_quat(scalar_first=True), t, gyro, bias)
     assert angle0 < 0.2
