@@ -44,7 +44,7 @@ def main() -> None:
     for name, cfg in (("gyro only (propagation)", FilterConfig(use_accel=False, use_flow=False)),
                       ("ahrs (gyro + accel)", FilterConfig(use_flow=False)), ("fused (gyro + accel + flow)", FilterConfig())):
         best = 0.0
-        for _ in range(2):
+        for _ in range(5):  # best of five: this VM's speed varies by tens of per cent
             t0 = time.perf_counter()
             run_filter(T, G, A, np.eye(3), np.zeros(3), P0, noise, cfg, flow)
             best = max(best, T.size / (time.perf_counter() - t0))

@@ -148,6 +148,14 @@ def _mm3(A, B, out):
 
 
 @numba.njit(cache=True)
+def _mm3T(A, B, out):
+    """out = A @ B.T for 3x3 arrays."""
+    for r in range(3):
+        for c in range(3):
+            out[r, c] = A[r, 0] * B[c, 0] + A[r, 1] * B[c, 1] + A[r, 2] * B[c, 2]
+
+
+@numba.njit(cache=True)
 def _exp_jr_into(v, dR, Jr):
     """Rodrigues' exp and the right Jacobian of v, written into dR and Jr (no allocation)."""
     th2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
@@ -237,19 +245,60 @@ def _propagate(R, b, P, w0, w1, dt, q_ang, q_bias, pre_on, J, Sig, S):
 
 
 @numba.njit(cache=True)
+def _inv3(A, out):
+    """Inverse of a 3x3 matrix by its adjugate, into ``out`` (a LAPACK call costs more than this)."""
+    c00 = A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]
+    c01 = A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]
+    c02 = A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]
+    det = A[0, 0] * c00 + A[0, 1] * c01 + A[0, 2] * c02
+    inv_det = 1.0 / det
+    out[0, 0] = c00 * inv_det
+    out[1, 0] = c01 * inv_det
+    out[2, 0] = c02 * inv_det
+    out[0, 1] = (A[0, 2] * A[2, 1] - A[0, 1] * A[2, 2]) * inv_det
+    out[1, 1] = (A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0]) * inv_det
+    out[2, 1] = (A[0, 1] * A[2, 0] - A[0, 0] * A[2, 1]) * inv_det
+    out[0, 2] = (A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1]) * inv_det
+    out[1, 2] = (A[0, 2] * A[1, 0] - A[0, 0] * A[1, 2]) * inv_det
+    out[2, 2] = (A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]) * inv_det
+    return out
+
+
+@numba.njit(cache=True)
+def _quad3(y, Si):
+    """y^T Si y for a 3-vector."""
+    v = 0.0
+    for r in range(3):
+        for c in range(3):
+            v += y[r] * Si[r, c] * y[c]
+    return v
+
+
+@numba.njit(cache=True)
 def _apply(R, b, P, y, C, Sy, gate):
     """Kalman update given the innovation y, its covariance Sy and the state-innovation covariance C (6, 3):
-    K = C Sy^-1, P <- P - K C^T, symmetrised. Rejected (nothing changed) when y^T Sy^-1 y > gate."""
-    Si = np.linalg.inv(Sy)
-    d2 = y @ Si @ y
+    K = C Sy^-1, P <- P - K C^T (in place, kept symmetric). Rejected (nothing changed) when
+    y^T Sy^-1 y > gate. Written out in loops: at 20 flow pairs a second, small BLAS/LAPACK calls
+    cost more than the rest of the filter."""
+    Si = _inv3(Sy, np.empty((3, 3)))
+    d2 = _quad3(y, Si)
     if d2 > gate:
         return R, b, P, False, d2
-    K = C @ Si
-    dx = K @ y
+    K = np.empty((6, 3))
+    dx = np.zeros(6)
+    for r in range(6):
+        for c in range(3):
+            K[r, c] = C[r, 0] * Si[0, c] + C[r, 1] * Si[1, c] + C[r, 2] * Si[2, c]
+        dx[r] = K[r, 0] * y[0] + K[r, 1] * y[1] + K[r, 2] * y[2]
     R = R @ _exp(dx[0:3])
-    b = b + dx[3:6]
-    P = P - K @ C.T
-    P = 0.5 * (P + P.T)
+    for i in range(3):
+        b[i] += dx[3 + i]
+    for r in range(6):
+        for c in range(r, 6):
+            v = P[r, c] - (K[r, 0] * C[c, 0] + K[r, 1] * C[c, 1] + K[r, 2] * C[c, 2])
+            w = P[c, r] - (K[c, 0] * C[r, 0] + K[c, 1] * C[r, 1] + K[c, 2] * C[r, 2])
+            P[r, c] = 0.5 * (v + w)
+            P[c, r] = P[r, c]
     return R, b, P, True, d2
 
 
@@ -301,7 +350,7 @@ def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, a
         S0 = H @ C
         scale = 1.0
         if adapt_on:
-            d2n = y @ np.linalg.solve(S0 + np.eye(3) * accel_sigma**2, y)
+            d2n = _quad3(y, _inv3(S0 + np.eye(3) * accel_sigma**2, np.empty((3, 3))))
             adapt[0], scale = _adapted_scale(d2n, 2.0, adapt[0], adapt_weight)
             # Huber: an innovation beyond HUBER_K sigma is down-weighted in proportion (its noise
             # inflated by |r| / k), so the onset of an acceleration cannot kick the bias before the
@@ -364,6 +413,13 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
     ring_n = 0
     cos_change_gate = np.cos(accel_change_gate)
     adapt_flow = np.array([1.0, 1.0, 0.0, 0.0])
+    FT = np.zeros((3, 3))  # scratch for the flow update
+    FJPJ = np.zeros((3, 3))
+    FU = np.zeros((3, 3))
+    FV = np.zeros((3, 3))
+    FSi = np.zeros((3, 3))
+    FS = np.zeros((3, 3))
+    FC = np.zeros((6, 3))
     Rs[0] = R
     bs[0] = b
     Ps[0] = P
@@ -397,14 +453,23 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
                     y = _log(R01.T @ _exp(flow_r[j]))
                     rot = np.sqrt(np.sum(flow_r[j] ** 2))
                     Rm = flow_cov[j] + np.eye(3) * (flow_floor**2 + (flow_scale_error * rot) ** 2)
-                    JPJ = J @ Pbb0 @ J.T
-                    Sy = JPJ + Sig + Rm
-                    Sy = 0.5 * (Sy + Sy.T)
-                    C = np.zeros((6, 3))
-                    C[0:3, :] = R01.T @ P0b @ J.T + JPJ + Sig
-                    C[3:6, :] = Pbb0 @ J.T
+                    # T = J Pbb0; JPJ = T J^T; C = [R01^T P0b J^T + JPJ + Sig ; T^T] (Pbb0 symmetric).
+                    _mm3(J, Pbb0, FT)
+                    _mm3T(FT, J, FJPJ)
+                    _mm3(R01.T.copy(), P0b, FU)
+                    _mm3T(FU, J, FV)
+                    for r in range(3):
+                        for c in range(3):
+                            FC[r, c] = FV[r, c] + FJPJ[r, c] + Sig[r, c]
+                            FC[3 + r, c] = FT[c, r]
+                    for r in range(3):
+                        for c in range(3):
+                            FS[r, c] = 0.5 * (FJPJ[r, c] + FJPJ[c, r] + Sig[r, c] + Sig[c, r]
+                                              + Rm[r, c] + Rm[c, r])
+                    C = FC
+                    Sy = FS
                     if adapt_on:
-                        d2n = y @ np.linalg.solve(Sy, y)
+                        d2n = _quad3(y, _inv3(Sy, FSi))
                         adapt_flow[0], scale = _adapted_scale(d2n, 3.0, adapt_flow[0], adapt_w_flow)
                         adapt_flow[1] = scale
                         adapt_flow[2] += scale
