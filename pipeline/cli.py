@@ -274,12 +274,19 @@ def fuse(
     gyro_noise_density: GyroWhiteOption = None,
     gyro_random_walk: GyroRandomWalkOption = None,
     gyro_bias_instability: GyroBiasInstabilityOption = None,
+    flow_dir: Annotated[Optional[Path], typer.Option("--flow", help="Folder holding flow.parquet (default: FLIGHT; "
+                                                     "in the DVC layout data/flow/NAME).")] = None,
+    output: Annotated[Optional[Path], typer.Option("--output", "-o", help="Where attitude.parquet and metrics.json "
+                                                   "go (default: FLIGHT).")] = None,
 ) -> None:
-    """Re-run the attitude estimators (gyro only, AHRS, fused with flow): attitude.parquet, metrics.json."""
+    """Re-run the attitude estimators (gyro only, AHRS, fused with flow and its smoothed solution,
+    peers): attitude.parquet, metrics.json."""
     from stages.fuse import run_fuse
 
     values = _noise_values(gyro_noise_density, gyro_random_walk, gyro_bias_instability)
-    r = run_fuse(flight, noise, datasheet=noise_from_datasheet, values=values)
+    if flow_dir is not None and not (flow_dir / "flow.parquet").is_file():
+        raise FlightfuseError(f"{flow_dir}: no flow.parquet (run flightfuse flow first)")
+    r = run_fuse(flight, noise, datasheet=noise_from_datasheet, values=values, flow_dir=flow_dir, out_dir=output)
     out.print(f"noise    {r['noise']['source']}: {r['noise_source']}")
     for f in r["noise"]["flags"] + r["noise"]["notes"]:
         console.print(f"[yellow]noise:[/yellow] {f}", highlight=False)
@@ -298,7 +305,7 @@ def fuse(
         out.print(table)
     for n in r.get("notes", []):
         console.print(f"[yellow]note:[/yellow] {n}", highlight=False)
-    out.print(f"wrote    {flight}/attitude.parquet, metrics.json")
+    out.print(f"wrote    {output or flight}/attitude.parquet, metrics.json")
 
 
 def _calibrate_into(output: Path, calibration: Path | None, noise: Path | None, announce: bool):

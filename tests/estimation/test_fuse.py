@@ -119,3 +119,17 @@ def test_flow_does_not_depend_on_the_number_of_threads(fused, tmp_path):
     a, b = (pd.read_parquet(tmp_path / d / "flow.parquet") for d in ("one", "three"))
     assert len(a) > 1200  # more than one span
     pd.testing.assert_frame_equal(a, b)
+
+
+def test_cli_fuse_takes_the_flow_from_its_own_folder_and_writes_where_asked(fused, tmp_path):
+    """The DVC layout keeps flow.parquet apart from the flight (data/flow/NAME): --flow and -o."""
+    from tests.test_cli import flightfuse
+
+    flight, _ = fused
+    res = flightfuse("fuse", str(flight), "--noise-from-datasheet", "icm20602", "--flow", str(flight), "-o", str(tmp_path / "out"))
+    assert res.returncode == 0, res.stderr
+    assert "fused_smoothed" in res.stdout and "tilt" in res.stdout
+    doc = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert {"fused", "fused_smoothed"} <= set(doc["estimators"]) and doc["truth_alignment"]["applied"] is False
+    bad = flightfuse("fuse", str(flight), "--flow", str(tmp_path / "nowhere"))
+    assert bad.returncode != 0 and "no flow.parquet" in bad.stderr and "Traceback" not in bad.stderr
