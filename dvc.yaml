@@ -8,6 +8,7 @@ stages:
     deps:
       - stages/simulate.py
       - pipeline/sim
+      - pipeline/formats/logwriter.py
     params:
       - simulate
     outs:

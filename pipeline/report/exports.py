@@ -38,7 +38,7 @@ def write_tum(att: pd.DataFrame, estimator: str, truth: pd.DataFrame | None, pat
 
 def write_attitude_mcap(att: pd.DataFrame, truth: pd.DataFrame | None, path: Path, frame_id: str = "world") -> list[str]:
     """One ``/flightfuse/<estimator>/pose`` topic per estimator (+ ``/truth/pose``); returns the topics."""
-    from pipeline.sim.logwriter import McapRos2Writer  # the same MCAP writer the simulator uses
+    from pipeline.formats.logwriter import McapRos2Writer  # the same MCAP writer the simulator uses
 
     layout = msgs.fixed_layout(msgs.POSE_STAMPED, frame_id, "cdr")
     topics = []

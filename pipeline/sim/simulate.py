@@ -23,7 +23,7 @@ from pipeline.formats import messages as msgs
 from pipeline.sim.camera import (CameraMount, ExposureModel, FrameRenderer, PinholeCamera, make_ground_texture,
                                  misaligned_mount)
 from pipeline.sim.imu_model import ImuErrorStream, ImuModel, preset
-from pipeline.sim.logwriter import LogWriter, infer_format, open_log_writer
+from pipeline.formats.logwriter import LogWriter, infer_format, open_log_writer
 from pipeline.constants import GRAVITY
 from pipeline.sim.trajectory import SurveyPlan, Trajectory, static_trajectory, survey_flight
 from pipeline.so3 import quat_from_matrix

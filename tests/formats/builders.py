@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.formats import messages as m
-from pipeline.sim.logwriter import open_log_writer
+from pipeline.formats.logwriter import open_log_writer
 
 START = 1_781_000_000_000_000_000
 
