@@ -323,17 +323,25 @@ def _tilt_floor(R, P, floor2):
 
 
 @numba.njit(cache=True)
-def _adapted_scale(d2_nominal, dof, ema, weight):
-    """New EMA of the per-dof NIS computed with the nominal noise, and the noise scale (>= 1) it implies."""
-    ema = (1.0 - weight) * ema + weight * d2_nominal / dof
-    return ema, max(1.0, ema)
+def _adapt_noise(adapt, d2_nominal, dof, weight, huber_k):
+    """Noise scale (>= 1) for one update from the NIS computed with the nominal noise: the EMA of the
+    per-dof NIS (``adapt[0]``, updated), or with ``huber_k`` > 0 at least |r| / huber_k for a single
+    innovation beyond huber_k sigma. ``adapt[1]``, ``adapt[2]`` accumulate the scales and updates."""
+    adapt[0] = (1.0 - weight) * adapt[0] + weight * d2_nominal / dof
+    scale = max(1.0, adapt[0])
+    r = np.sqrt(d2_nominal / dof)
+    if huber_k > 0.0 and r > huber_k and r / huber_k > scale:
+        scale = r / huber_k
+    adapt[1] += scale
+    adapt[2] += 1.0
+    return scale
 
 
 @numba.njit(cache=True)
 def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, accel_sigma, H, tilt_floor2,
                    adapt, adapt_on, adapt_weight, accel_gate):
     """The zero-rate and gravity measurements that waited for the open flow pair to close.
-    ``adapt`` holds [EMA of the gravity NIS per dof, its noise scale, sum of scales, updates]."""
+    ``adapt`` holds [EMA of the gravity NIS per dof, sum of scales, updates] (_adapt_noise)."""
     if pend_zr:
         H[:, :] = 0.0
         for i in range(3):
@@ -351,16 +359,10 @@ def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, a
         scale = 1.0
         if adapt_on:
             d2n = _quad3(y, _inv3(S0 + np.eye(3) * accel_sigma**2, np.empty((3, 3))))
-            adapt[0], scale = _adapted_scale(d2n, 2.0, adapt[0], adapt_weight)
             # Huber: an innovation beyond HUBER_K sigma is down-weighted in proportion (its noise
             # inflated by |r| / k), so the onset of an acceleration cannot kick the bias before the
             # average has caught up.
-            r = np.sqrt(d2n / 2.0)
-            if r > HUBER_K and r / HUBER_K > scale:
-                scale = r / HUBER_K
-            adapt[1] = scale
-            adapt[2] += scale
-            adapt[3] += 1.0
+            scale = _adapt_noise(adapt, d2n, 2.0, adapt_weight, HUBER_K)
         R, b, P, used, d2 = _apply(R, b, P, y, C, S0 + np.eye(3) * (scale * accel_sigma**2), accel_gate)
         if used:
             P = _tilt_floor(R, P, tilt_floor2)
@@ -407,12 +409,12 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
     R_pend = np.eye(3)
     S = np.zeros((8, 3, 3))
     H = np.zeros((3, 6))
-    adapt_acc = np.array([1.0, 1.0, 0.0, 0.0])  # EMA of NIS/dof, scale, sum of scales, count
+    adapt_acc = np.array([1.0, 0.0, 0.0])  # EMA of NIS/dof, sum of scales, count (_adapt_noise)
     fw_ring = np.zeros((CHANGE_WINDOWS, 3))  # the last windows' specific-force directions (world frame)
     ring_i = 0
     ring_n = 0
     cos_change_gate = np.cos(accel_change_gate)
-    adapt_flow = np.array([1.0, 1.0, 0.0, 0.0])
+    adapt_flow = np.array([1.0, 0.0, 0.0])
     FT = np.zeros((3, 3))  # scratch for the flow update
     FJPJ = np.zeros((3, 3))
     FU = np.zeros((3, 3))
@@ -470,10 +472,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
                     Sy = FS
                     if adapt_on:
                         d2n = _quad3(y, _inv3(Sy, FSi))
-                        adapt_flow[0], scale = _adapted_scale(d2n, 3.0, adapt_flow[0], adapt_w_flow)
-                        adapt_flow[1] = scale
-                        adapt_flow[2] += scale
-                        adapt_flow[3] += 1.0
+                        scale = _adapt_noise(adapt_flow, d2n, 3.0, adapt_w_flow, 0.0)
                         Sy = Sy + (scale - 1.0) * Rm
                     R, b, P, used, d2 = _apply(R, b, P, y, C, Sy, flow_gate)
                     if used:
@@ -526,7 +525,8 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
             wn = np.sqrt(np.sum((w_b - b) ** 2))
             # Gravity is fixed in the world: a specific-force direction that moved in the world frame
             # since the last window (the body's rotation taken out by the gyro) is an acceleration.
-            fw = R @ (f / fn)
+            f_dir = f / fn
+            fw = R @ f_dir
             # Against the mean of the last CHANGE_WINDOWS windows: a half-second baseline sees an
             # acceleration begin or end while the vibration left in each window averages down.
             ref = fw_ring.sum(axis=0)
@@ -536,7 +536,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
             ring_i = (ring_i + 1) % fw_ring.shape[0]
             ring_n += 1
             if abs(fn - GRAVITY) < accel_gate_g * GRAVITY and wn < accel_gate_rate and steady:
-                pend_f[:] = f / fn
+                pend_f[:] = f_dir
                 R_pend[:, :] = R
                 pend_acc = True
             acc_sum[:] = 0.0
@@ -554,8 +554,8 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
         bs[k + 1] = b
         Ps[k + 1] = P
     return (Rs, bs, Ps, n_flow_used, n_flow_rejected, n_accel_used, n_zero_rate,
-            adapt_acc[2] / adapt_acc[3] if adapt_acc[3] > 0 else 1.0,
-            adapt_flow[2] / adapt_flow[3] if adapt_flow[3] > 0 else 1.0)
+            adapt_acc[1] / adapt_acc[2] if adapt_acc[2] > 0 else 1.0,
+            adapt_flow[1] / adapt_flow[2] if adapt_flow[2] > 0 else 1.0)
 
 
 @dataclass
