@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.errors import FlightfuseError
 from pipeline.estimation.noise import NoiseRequest, resolve
-from pipeline.estimation.fuse import estimate_all, initialise, metrics, truth_alignment
+from pipeline.estimation.fuse import estimate_all, metrics, truth_alignment
 from pipeline.so3 import interpolate_quaternions
 from pipeline.tables import write_json, write_table
 from stages.common import file_digest, flight_key, is_current, load_params, prune, run_flights, run_stage, write_key
@@ -72,7 +72,7 @@ def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None
         t_truth, q_truth = truth["t_ns"].to_numpy(), truth[["qw", "qx", "qy", "qz"]].to_numpy()
         # Motion capture tracks a marker body whose axes are set by hand: express the truth in the
         # IMU's axes when the angular rates say they differ (by more than ALIGN_MIN_DEG and 4 sigma).
-        R_al, angle, used, sigma = truth_alignment(t_truth, q_truth, t, g, initialise(t, g, a, None).bias)
+        R_al, angle, used, sigma = truth_alignment(t_truth, q_truth, t, g)
         applied = angle > max(ALIGN_MIN_DEG, 4.0 * sigma)
         if applied:
             q_truth = (Rotation.from_quat(q_truth, scalar_first=True) * Rotation.from_matrix(R_al).inv()).as_quat(

@@ -137,18 +137,40 @@ def final_prior(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, fwd: Filt
     return R_end, b_end, P, source
 
 
-def ahrs_attitude(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, noise: GyroNoise) -> np.ndarray:
-    """The gyro + accelerometer filter alone (still start, warm-up check and zero-rate updates as in
-    estimate_all), heading zero: (n, 3, 3) body -> world. The flow stage's tilt prior."""
+@dataclass
+class FilterSetup:
+    """What every run of the filter over a record starts from."""
+
+    segs: list
+    still: np.ndarray  # per-sample motionless mask (zero-rate updates)
+    init: Initial
+    noise: GyroNoise  # with the warm-up term when the still start drifts
+    P0: np.ndarray
+
+
+def filter_setup(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, noise: GyroNoise,
+                 truth_q0: np.ndarray | None) -> FilterSetup:
+    """Motionless segments, still-start initialisation, warm-up check (its note in init.notes) and the
+    initial covariance (heading 1 deg from truth, else unknown)."""
     segs = static_segments(t_ns, gyro, accel, min_duration_s=2.0)
-    init = initialise(t_ns, gyro, accel, None, segs)
-    psd, _ = warmup_bias_psd(init, noise)
-    noise = dataclasses.replace(noise, warmup_psd=psd)
-    P0 = np.diag([np.radians(1.0) ** 2] * 2 + [np.pi**2] + [max(noise.bias_instability, 1e-4) ** 2] * 3)
+    init = initialise(t_ns, gyro, accel, truth_q0, segs)
+    psd, note = warmup_bias_psd(init, noise)
+    if note:
+        init.notes.append(note)
+        noise = dataclasses.replace(noise, warmup_psd=psd)
+    P0 = np.diag([np.radians(1.0) ** 2] * 2 + [np.radians(1.0 if truth_q0 is not None else 180.0) ** 2]
+                 + [max(noise.bias_instability, 1e-4) ** 2] * 3)
+    return FilterSetup(segs, motionless_mask(t_ns, segs), init, noise, P0)
+
+
+def ahrs_attitude(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, noise: GyroNoise) -> np.ndarray:
+    """The gyro + accelerometer filter alone (set up as in estimate_all), heading zero: (n, 3, 3)
+    body -> world. The flow stage's tilt prior."""
+    su = filter_setup(t_ns, gyro, accel, noise, None)
     # No tilt floor here: the floor keeps gravity's weight up (right for consistency), while a prior
     # for the flow's plane normal is best smooth (flow p99 error 0.052 deg with the floor, 0.05 bound).
     cfg = FilterConfig(use_flow=False, accel_tilt_floor_rad=0.0)
-    return run_filter(t_ns, gyro, accel, init.R0, init.bias, P0, noise, cfg, None, motionless_mask(t_ns, segs)).R
+    return run_filter(t_ns, gyro, accel, su.init.R0, su.init.bias, su.P0, su.noise, cfg, None, su.still).R
 
 
 def _entry(res) -> tuple:
@@ -160,18 +182,11 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                  peers: bool = True) -> tuple[dict, Initial, dict]:
     """All estimators over one record: {name: (q (n,4), bias (n,3), sigma_rpy (n,3) or None, P_att or None)};
     with ``peers`` also VQF and imufusion where installed."""
-    segs = static_segments(t_ns, gyro, accel, min_duration_s=2.0)
-    still = motionless_mask(t_ns, segs)
-    init = initialise(t_ns, gyro, accel, truth_q0, segs)
-    psd, note = warmup_bias_psd(init, noise)
-    if note:
-        init.notes.append(note)
-        noise = dataclasses.replace(noise, warmup_psd=psd)
+    su = filter_setup(t_ns, gyro, accel, noise, truth_q0)
+    init, noise, still, P0 = su.init, su.noise, su.still, su.P0
     out = {}
     q_imu = integrate_gyro(quat_from_matrix(init.R0), t_ns, gyro - init.bias)
     out["imu_only"] = (q_imu, np.tile(init.bias, (t_ns.size, 1)), None)
-    P0 = np.diag([np.radians(1.0) ** 2] * 2 + [np.radians(1.0 if truth_q0 is not None else 180.0) ** 2]
-                 + [max(noise.bias_instability, 1e-4) ** 2] * 3)
     info = {}
     for name, cfg in (("ahrs", FilterConfig(use_flow=False)), ("fused", FilterConfig(use_flow=True))):
         if name == "fused" and flow is None:
@@ -184,7 +199,7 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
         if cfg.use_flow:
             info[name]["mean_noise_scale"]["flow"] = round(res.flow_noise_scale, 3)
         if name == "fused":
-            R_end, b_end, P_end, source = final_prior(t_ns, gyro, accel, res, noise, segs)
+            R_end, b_end, P_end, source = final_prior(t_ns, gyro, accel, res, noise, su.segs)
             bwd = run_backward(t_ns, gyro, accel, R_end, b_end, P_end, noise, cfg, flow, still)
             out["fused_smoothed"] = _entry(combine_two_filters(res, bwd, cfg.accel_tilt_floor_rad))
             info["fused_smoothed"] = {"backward_prior": source, "flow_used_backward": bwd.flow_used,
@@ -225,11 +240,12 @@ def tilt_errors(q_est: np.ndarray, q_true: np.ndarray) -> np.ndarray:
     return np.arccos(np.clip(np.sum(up_e * up_t, axis=1), -1.0, 1.0))
 
 
-def truth_alignment(t_truth_ns: np.ndarray, q_truth: np.ndarray, t_ns: np.ndarray, gyro: np.ndarray,
-                    bias: np.ndarray) -> tuple[np.ndarray, float, int, float]:
+def truth_alignment(t_truth_ns: np.ndarray, q_truth: np.ndarray, t_ns: np.ndarray,
+                    gyro: np.ndarray) -> tuple[np.ndarray, float, int, float]:
     """The constant rotation R (truth body axes -> IMU axes) that best maps the truth's body rates onto
-    the bias-corrected gyro's (Kabsch, scipy's align_vectors, on high-passed rates), its angle [deg],
-    the number of rate samples used and the angle's standard error [deg]. Motion capture tracks a marker body whose axes are set by hand, not the IMU's."""
+    the gyro's (Kabsch, scipy's align_vectors, on high-passed rates: the gyro bias, constant or
+    drifting slowly, is taken out by the high-pass), its angle [deg], the number of rate samples used
+    and the angle's standard error [deg]. Motion capture tracks a marker body whose axes are set by hand, not the IMU's."""
     tt = np.asarray(t_truth_ns, dtype=np.int64)
     if tt.size < 10:
         return np.eye(3), 0.0, 0, float("inf")
@@ -238,7 +254,7 @@ def truth_alignment(t_truth_ns: np.ndarray, q_truth: np.ndarray, t_ns: np.ndarra
     ok = dt > 0
     w_truth = (Rt[:-1].inv() * Rt[1:]).as_rotvec()[ok] / dt[ok, None]  # body rates between samples
     tm = (tt[:-1] + np.diff(tt) // 2)[ok]
-    w_imu = np.stack([np.interp(tm, t_ns, gyro[:, i] - bias[i]) for i in range(3)], axis=1)
+    w_imu = np.stack([np.interp(tm, t_ns, gyro[:, i]) for i in range(3)], axis=1)
     # High-pass both (a centred 10-s mean removed): a bias that drifts after the still start would
     # otherwise read as a rotation of the axes (1.1 deg on a simulated warm-up flight).
     rate = 1e9 / float(np.median(np.diff(tm)))
