@@ -44,21 +44,24 @@ def reverse_flow(flow: dict | None) -> dict | None:
             "rotvec": -np.asarray(flow["rotvec"], dtype=float), "cov": cov, "ok": np.asarray(flow["ok"], dtype=bool)}
 
 
+def _negated_bias(P: np.ndarray) -> np.ndarray:
+    """The (..., 6, 6) covariance of (dtheta, -db) given that of (dtheta, db): cross blocks negated."""
+    Q = P.copy()
+    Q[..., 0:3, 3:6] *= -1.0
+    Q[..., 3:6, 0:3] *= -1.0
+    return Q
+
+
 def run_backward(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R_end: np.ndarray, b_end: np.ndarray,
                  P_end: np.ndarray, noise: GyroNoise, config: FilterConfig, flow: dict | None = None,
                  still: np.ndarray | None = None) -> FilterOutput:
     """The filter run from the last sample to the first; the output is in forward time order and in the
     forward's conventions (bias b, not -b). ``R_end, b_end, P_end`` are its prior at the last sample."""
-    P0 = P_end.copy()
-    P0[0:3, 3:6] *= -1.0  # the bias state is negated
-    P0[3:6, 0:3] *= -1.0
-    res = run_filter(-t_ns[::-1], -gyro[::-1], accel[::-1], R_end, -b_end, P0, noise, config, reverse_flow(flow),
-                     None if still is None else still[::-1])
-    P = res.P[::-1].copy()
-    P[:, 0:3, 3:6] *= -1.0
-    P[:, 3:6, 0:3] *= -1.0
-    return FilterOutput(res.R[::-1].copy(), -res.bias[::-1], P, res.flow_used, res.flow_rejected, res.accel_used,
-                        res.zero_rate_used, res.accel_noise_scale, res.flow_noise_scale)
+    res = run_filter(-t_ns[::-1], -gyro[::-1], accel[::-1], R_end, -b_end, _negated_bias(P_end), noise, config,
+                     reverse_flow(flow), None if still is None else still[::-1])
+    return FilterOutput(res.R[::-1].copy(), -res.bias[::-1], _negated_bias(res.P[::-1]), res.flow_used,
+                        res.flow_rejected, res.accel_used, res.zero_rate_used, res.accel_noise_scale,
+                        res.flow_noise_scale)
 
 
 @numba.njit(cache=True)
