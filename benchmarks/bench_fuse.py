@@ -31,12 +31,13 @@ def main() -> None:
     flow = None
     flow_dir = Path(sys.argv[2] if len(sys.argv) > 2 else "data/flow/flight")
     if (flow_dir / "flow.parquet").exists():
-        fl = pq.read_table(flow_dir / "flow.parquet").to_pandas()
-        flow = {"t0_ns": np.concatenate([fl["t0_ns"].to_numpy() + k * span for k in range(10)]),
-                "t1_ns": np.concatenate([fl["t1_ns"].to_numpy() + k * span for k in range(10)]),
-                "rotvec": np.tile(fl[["rx", "ry", "rz"]].to_numpy(), (10, 1)),
-                "cov": np.tile(fl[[f"cov_{i}{j}" for i in "xyz" for j in "xyz"]].to_numpy().reshape(-1, 3, 3), (10, 1, 1)),
-                "ok": np.tile(fl["ok"].to_numpy(), 10)}
+        from stages.fuse import flow_measurements
+
+        one = flow_measurements(pq.read_table(flow_dir / "flow.parquet").to_pandas())
+        flow = {"t0_ns": np.concatenate([one["t0_ns"] + k * span for k in range(10)]),
+                "t1_ns": np.concatenate([one["t1_ns"] + k * span for k in range(10)]),
+                "rotvec": np.tile(one["rotvec"], (10, 1)), "cov": np.tile(one["cov"], (10, 1, 1)),
+                "ok": np.tile(one["ok"], 10)}
     P0 = np.diag([1e-4] * 3 + [1e-8] * 3)
     noise = GyroNoise(2e-4, 3e-6, 5e-5, 100.0)
     run_filter(T[:2000], G[:2000], A[:2000], np.eye(3), np.zeros(3), P0, noise, FilterConfig(), flow)  # compile

@@ -43,6 +43,13 @@ def noise_request(noise_file: Path | None = None, datasheet: str | None = None,
     return NoiseRequest(document, datasheet, dict(values or {}))
 
 
+def flow_measurements(fl) -> dict:
+    """flow.parquet's rows as the filter takes them: t0_ns, t1_ns, rotvec (n, 3), cov (n, 3, 3), ok."""
+    return {"t0_ns": fl["t0_ns"].to_numpy(), "t1_ns": fl["t1_ns"].to_numpy(), "rotvec": fl[["rx", "ry", "rz"]].to_numpy(),
+            "cov": fl[[f"cov_{i}{j}" for i in "xyz" for j in "xyz"]].to_numpy().reshape(-1, 3, 3),
+            "ok": fl["ok"].to_numpy()}
+
+
 def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None = None,
              values: dict | None = None, flow_dir: Path | None = None, out_dir: Path | None = None) -> dict:
     """Fuse one flight. The noise model comes from ``noise_file`` (flightfuse or Kalibr yaml), else the
@@ -61,11 +68,7 @@ def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None
     noise = model.gyro
     flow = None
     if (flow_dir / "flow.parquet").exists():
-        fl = pq.read_table(flow_dir / "flow.parquet").to_pandas()
-        flow = {"t0_ns": fl["t0_ns"].to_numpy(), "t1_ns": fl["t1_ns"].to_numpy(),
-                "rotvec": fl[["rx", "ry", "rz"]].to_numpy(),
-                "cov": fl[[f"cov_{i}{j}" for i in "xyz" for j in "xyz"]].to_numpy().reshape(-1, 3, 3),
-                "ok": fl["ok"].to_numpy()}
+        flow = flow_measurements(pq.read_table(flow_dir / "flow.parquet").to_pandas())
     truth = pq.read_table(flight / "truth.parquet").to_pandas() if (flight / "truth.parquet").exists() else None
     alignment = None
     if truth is not None:
