@@ -331,7 +331,7 @@ def _noise_values(gyro_noise_density, gyro_random_walk, gyro_bias_instability) -
 
 def _metrics_table(rows: list[dict]) -> Table:
     found = {k.removeprefix("rmse_total_") for r in rows for k in r if k.startswith("rmse_total_")}
-    order = ("imu_only", "ahrs", "fused", "fused_smoothed", "vqf", "imufusion")
+    from pipeline.estimation.fuse import ESTIMATORS as order
     ests = [e for e in order if e in found] + sorted(found - set(order))
     table = Table(show_header=True, header_style="bold")
     table.add_column("flight", justify="left")

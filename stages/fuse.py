@@ -14,7 +14,8 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.errors import FlightfuseError
 from pipeline.estimation.noise import NoiseRequest, resolve
-from pipeline.estimation.fuse import estimate_all, metrics, truth_alignment
+from pipeline.calib.static_segments import static_segments
+from pipeline.estimation.fuse import estimate_all, metrics, rest_tilt_residual, truth_alignment
 from pipeline.so3 import interpolate_quaternions
 from pipeline.tables import write_json, write_table
 from stages.common import file_digest, flight_key, is_current, load_params, prune, run_flights, run_stage, write_key
@@ -26,6 +27,7 @@ ATT_UNITS = {"t_ns": "ns", "roll": "rad", "pitch": "rad", "yaw": "rad", "bias_x"
 #: Truth axes differing from the IMU's by more than this [deg] are rotated onto them before the
 #: metrics (simulated truth is in the IMU's axes: 0.01-0.05 deg is what the rate fit then finds).
 ALIGN_MIN_DEG = 0.5
+REST_CHECK_DEG = 0.1
 
 
 def noise_request(noise_file: Path | None = None, datasheet: str | None = None,
@@ -75,15 +77,29 @@ def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None
         t_truth, q_truth = truth["t_ns"].to_numpy(), truth[["qw", "qx", "qy", "qz"]].to_numpy()
         # Motion capture tracks a marker body whose axes are set by hand: express the truth in the
         # IMU's axes when the angular rates say they differ (by more than ALIGN_MIN_DEG and 4 sigma).
-        R_al, angle, used, sigma = truth_alignment(t_truth, q_truth, t, g)
+        R_al, angle, used, sigma, offset = truth_alignment(t_truth, q_truth, t, g)
         applied = angle > max(ALIGN_MIN_DEG, 4.0 * sigma)
+        q_aligned = (Rotation.from_quat(q_truth, scalar_first=True) * Rotation.from_matrix(R_al).inv()).as_quat(
+            scalar_first=True)
+        # At rest the accelerometer reads the vertical in the IMU's axes: an alignment that makes the
+        # truth's vertical disagree with it more (by REST_CHECK_DEG) is a fit to something else
+        # (g-sensitivity, marker flex in fast translation), not the marker axes; it is not applied.
+        segs = static_segments(t, g, a, min_duration_s=2.0)
+        rest_raw = rest_tilt_residual(t, a, segs, t_truth, q_truth)
+        rest_al = rest_tilt_residual(t, a, segs, t_truth, q_aligned)
+        refuted = rest_raw is not None and rest_al is not None and rest_al > rest_raw + REST_CHECK_DEG
+        applied = applied and not refuted
         if applied:
-            q_truth = (Rotation.from_quat(q_truth, scalar_first=True) * Rotation.from_matrix(R_al).inv()).as_quat(
-                scalar_first=True)
+            q_truth = q_aligned
         alignment = {"angle_deg": round(angle, 3), "sigma_deg": round(sigma, 3), "rate_samples": used,
+                     "clock_offset_ms": round(offset * 1e3, 2),
+                     "rest_tilt_residual_deg": None if rest_raw is None else
+                     {"as_recorded": round(rest_raw, 3), "aligned": round(rest_al, 3)},
                      "applied": bool(applied)}
+        if refuted:
+            alignment["not_applied_because"] = "the accelerometer at rest disagrees with the aligned truth"
     q0 = q_truth[0] if truth is not None else None
-    est, init, info = estimate_all(t, g, a, noise, flow, q0)
+    est, init, info = estimate_all(t, g, a, noise, flow, q0, accel_noise_density=model.accel_white)
 
     cols: dict[str, list] = {}
     for name, (q, bias, sig, _) in est.items():

@@ -12,6 +12,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline.errors import FlightfuseError
+from pipeline.estimation.fuse import ESTIMATORS
 from pipeline.report.exports import write_attitude_mcap, write_tum
 from pipeline.report.flight_plots import plot_attitude, plot_batch_rmse, plot_bias, plot_errors
 from pipeline.report.html import batch_report, flight_report
@@ -80,6 +81,7 @@ def summary_row(name: str, metrics: dict, meta: dict | None = None) -> dict:
            "duration_s": (meta or {}).get("imu", {}).get("duration_s")}
     for est, m in metrics.get("estimators", {}).items():
         row[f"rmse_total_{est}"] = m["rmse_deg"]["total"]
+        row[f"rmse_tilt_{est}"] = m["rmse_deg"].get("tilt")
         row[f"max_total_{est}"] = m["max_deg"]["total"]
         row[f"heading_drift_{est}"] = m["heading_drift_deg_per_min"]
         if "nees_inside_95" in m:
@@ -87,9 +89,9 @@ def summary_row(name: str, metrics: dict, meta: dict | None = None) -> dict:
     return row
 
 
-SUMMARY_UNITS = {"duration_s": "s", **{f"{p}_{e}": u for p, u in (("rmse_total", "deg"), ("max_total", "deg"),
+SUMMARY_UNITS = {"duration_s": "s", **{f"{p}_{e}": u for p, u in (("rmse_total", "deg"), ("rmse_tilt", "deg"), ("max_total", "deg"),
                                                                    ("heading_drift", "deg/min"))
-                                       for e in ("imu_only", "ahrs", "fused", "fused_smoothed", "vqf", "imufusion")}}
+                                       for e in ESTIMATORS}}
 
 
 def write_batch_report(root: Path, rows: list[dict], failures: list[tuple[str, str]]) -> pd.DataFrame:

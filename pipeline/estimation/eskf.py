@@ -116,6 +116,10 @@ class FilterConfig:
     # Zero-rate updates while the vehicle is motionless (a per-sample mask given to run_filter): the
     # gyro then reads its bias, so a bias that drifts on the ground is followed and yaw does not drift.
     use_zero_rate: bool = True
+    # Upper bound of the adaptive noise scale's running average (a variance factor): the average
+    # forgets with adapt_weight_* per update and never passes this (Huber still down-weights single
+    # outliers beyond it).
+    adapt_cap: float = 25.0
 
 
 @numba.njit(cache=True)
@@ -323,23 +327,27 @@ def _tilt_floor(R, P, floor2):
 
 
 @numba.njit(cache=True)
-def _adapt_noise(adapt, d2_nominal, dof, weight, huber_k):
+def _adapt_noise(adapt, d2_nominal, dof, weight, huber_k, cap):
     """Noise scale (>= 1) for one update from the NIS computed with the nominal noise: the EMA of the
-    per-dof NIS (``adapt[0]``, updated), or with ``huber_k`` > 0 at least |r| / huber_k for a single
-    innovation beyond huber_k sigma. ``adapt[1]``, ``adapt[2]`` accumulate the scales and updates."""
-    adapt[0] = (1.0 - weight) * adapt[0] + weight * d2_nominal / dof
+    per-dof NIS (``adapt[0]``, updated; each update's weight ``weight`` is also its decay, so the scale
+    forgets a disturbance after ~1/weight updates), held at ``cap`` at most (a filter whose every
+    innovation is large, a wrong start, must not learn to ignore the sensor that would pull it back),
+    or with ``huber_k`` > 0 at least |r| / huber_k for a single innovation beyond huber_k sigma.
+    ``adapt[1]``, ``adapt[2]``, ``adapt[3]`` accumulate the scales, the updates and the largest scale."""
+    adapt[0] = min((1.0 - weight) * adapt[0] + weight * d2_nominal / dof, cap)
     scale = max(1.0, adapt[0])
     r = np.sqrt(d2_nominal / dof)
     if huber_k > 0.0 and r > huber_k and r / huber_k > scale:
         scale = r / huber_k
     adapt[1] += scale
     adapt[2] += 1.0
+    adapt[3] = max(adapt[3], scale)
     return scale
 
 
 @numba.njit(cache=True)
 def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, accel_sigma, H, tilt_floor2,
-                   adapt, adapt_on, adapt_weight, accel_gate):
+                   adapt, adapt_on, adapt_weight, accel_gate, adapt_cap):
     """The zero-rate and gravity measurements that waited for the open flow pair to close.
     ``adapt`` holds [EMA of the gravity NIS per dof, sum of scales, updates] (_adapt_noise)."""
     if pend_zr:
@@ -362,7 +370,7 @@ def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, a
             # Huber: an innovation beyond HUBER_K sigma is down-weighted in proportion (its noise
             # inflated by |r| / k), so the onset of an acceleration cannot kick the bias before the
             # average has caught up.
-            scale = _adapt_noise(adapt, d2n, 2.0, adapt_weight, HUBER_K)
+            scale = _adapt_noise(adapt, d2n, 2.0, adapt_weight, HUBER_K, adapt_cap)
         R, b, P, used, d2 = _apply(R, b, P, y, C, S0 + np.eye(3) * (scale * accel_sigma**2), accel_gate)
         if used:
             P = _tilt_floor(R, P, tilt_floor2)
@@ -373,7 +381,7 @@ def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, a
 def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r, flow_cov, flow_ok,
          use_accel, use_flow, accel_sigma, accel_gate_g, accel_gate_rate, flow_gate, accel_every,
          flow_scale_error, flow_floor, recover_after, recover_bias, still, q_white, tilt_floor2,
-         adapt_on, adapt_w_accel, adapt_w_flow, accel_gate, accel_change_gate):
+         adapt_on, adapt_w_accel, adapt_w_flow, accel_gate, accel_change_gate, adapt_cap):
     n = t_ns.shape[0]
     Rs = np.zeros((n, 3, 3))
     bs = np.zeros((n, 3))
@@ -409,12 +417,12 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
     R_pend = np.eye(3)
     S = np.zeros((8, 3, 3))
     H = np.zeros((3, 6))
-    adapt_acc = np.array([1.0, 0.0, 0.0])  # EMA of NIS/dof, sum of scales, count (_adapt_noise)
+    adapt_acc = np.array([1.0, 0.0, 0.0, 1.0])  # EMA of NIS/dof, sum of scales, count (_adapt_noise)
     fw_ring = np.zeros((CHANGE_WINDOWS, 3))  # the last windows' specific-force directions (world frame)
     ring_i = 0
     ring_n = 0
     cos_change_gate = np.cos(accel_change_gate)
-    adapt_flow = np.array([1.0, 0.0, 0.0])
+    adapt_flow = np.array([1.0, 0.0, 0.0, 1.0])
     FT = np.zeros((3, 3))  # scratch for the flow update
     FJPJ = np.zeros((3, 3))
     FU = np.zeros((3, 3))
@@ -472,7 +480,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
                     Sy = FS
                     if adapt_on:
                         d2n = _quad3(y, _inv3(Sy, FSi))
-                        scale = _adapt_noise(adapt_flow, d2n, 3.0, adapt_w_flow, 0.0)
+                        scale = _adapt_noise(adapt_flow, d2n, 3.0, adapt_w_flow, 0.0, adapt_cap)
                         Sy = Sy + (scale - 1.0) * Rm
                     R, b, P, used, d2 = _apply(R, b, P, y, C, Sy, flow_gate)
                     if used:
@@ -490,7 +498,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
                 if pend_acc or pend_zr:
                     R, b, P, used = _apply_pending(R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f,
                                                    R_pend, accel_sigma, H, tilt_floor2, adapt_acc, adapt_on,
-                                                   adapt_w_accel, accel_gate)
+                                                   adapt_w_accel, accel_gate, adapt_cap)
                     n_zero_rate += pend_zr
                     n_accel_used += used
                     pend_acc = False
@@ -545,7 +553,8 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
             acc_n = 0
         if not pre_on and (pend_acc or pend_zr):
             R, b, P, used = _apply_pending(R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend,
-                                           accel_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate)
+                                           accel_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate,
+                                           adapt_cap)
             n_zero_rate += pend_zr
             n_accel_used += used
             pend_acc = False
@@ -555,7 +564,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
         Ps[k + 1] = P
     return (Rs, bs, Ps, n_flow_used, n_flow_rejected, n_accel_used, n_zero_rate,
             adapt_acc[1] / adapt_acc[2] if adapt_acc[2] > 0 else 1.0,
-            adapt_flow[1] / adapt_flow[2] if adapt_flow[2] > 0 else 1.0)
+            adapt_flow[1] / adapt_flow[2] if adapt_flow[2] > 0 else 1.0, adapt_acc[3], adapt_flow[3])
 
 
 @dataclass
@@ -569,6 +578,8 @@ class FilterOutput:
     zero_rate_used: int = 0
     accel_noise_scale: float = 1.0  # mean adaptive scale of the gravity noise over its updates
     flow_noise_scale: float = 1.0  # mean adaptive scale of the flow noise over its pairs
+    accel_noise_scale_max: float = 1.0  # largest scale of the gravity noise
+    flow_noise_scale_max: float = 1.0
 
 
 def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.ndarray, b0: np.ndarray,
@@ -582,7 +593,7 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         flow = {"t0_ns": np.zeros(0, np.int64), "t1_ns": np.zeros(0, np.int64), "rotvec": np.zeros((0, 3)),
                 "cov": np.zeros((0, 3, 3)), "ok": np.zeros(0, bool)}
     order = np.argsort(flow["t0_ns"], kind="stable")
-    Rs, bs, Ps, fu, fr, au, zu, sa, sf = _run(
+    Rs, bs, Ps, fu, fr, au, zu, sa, sf, ma, mf = _run(
         np.ascontiguousarray(t_ns, dtype=np.int64), np.ascontiguousarray(gyro, dtype=np.float64),
         np.ascontiguousarray(accel, dtype=np.float64), np.ascontiguousarray(R0, dtype=np.float64),
         np.ascontiguousarray(b0, dtype=np.float64), np.ascontiguousarray(P0, dtype=np.float64),
@@ -597,5 +608,5 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         float(config.recover_bias_rad_s), np.ascontiguousarray(still, dtype=np.int64), float(noise.white**2),
         float(config.accel_tilt_floor_rad**2) if config.use_accel else 0.0, bool(config.adaptive_noise),
         float(config.adapt_weight_accel), float(config.adapt_weight_flow), float(config.accel_gate),
-        float(config.accel_change_gate_rad))
-    return FilterOutput(Rs, bs, Ps, int(fu), int(fr), int(au), int(zu), float(sa), float(sf))
+        float(config.accel_change_gate_rad), float(config.adapt_cap))
+    return FilterOutput(Rs, bs, Ps, int(fu), int(fr), int(au), int(zu), float(sa), float(sf), float(ma), float(mf))

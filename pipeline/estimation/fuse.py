@@ -11,9 +11,10 @@ from scipy.ndimage import uniform_filter1d
 from scipy.spatial.transform import Rotation
 
 from pipeline.calib.static_segments import static_segments
+from pipeline.estimation.ahrs import AhrsConfig, run_ahrs
 from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, run_filter
 from pipeline.estimation.smoother import combine_two_filters, run_backward
-from pipeline.so3 import integrate_gyro, quat_from_matrix
+from pipeline.so3 import integrate_gyro, interpolate_quaternions, quat_from_matrix, quat_to_matrix
 
 
 #: The horizon [s] over which a warm-up drift seen during the still start sets the extra bias random
@@ -21,6 +22,15 @@ from pipeline.so3 import integrate_gyro, quat_from_matrix
 #: much short-term freedom for a smooth drift: longer horizons let gravity errors move the bias (on
 #: three simulated warm-up flights 8-15 s was best; 60 s doubled the fused error), shorter ones lag it.
 WARMUP_TIME_S = 10.0
+
+#: Initial tilt and bias sigma when the record starts in motion (no still start to read them from).
+NO_STILL_TILT_DEG = 10.0
+NO_STILL_BIAS_RAD_S = np.radians(2.0)
+NO_STILL_VELOCITY_M_S = 1.0
+
+
+#: Every estimator, in the order tables and plots show them: ours, then the peers (online, offline).
+ESTIMATORS = ("imu_only", "ahrs", "ahrs_smoothed", "fused", "fused_smoothed", "vqf", "vqf_offline", "imufusion")
 
 
 @dataclass
@@ -88,9 +98,17 @@ def initialise(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, truth_q0: 
         n = int(np.searchsorted(t_ns, t_ns[0] + 1_000_000_000))
         sl = slice(0, max(n, 2))
         static_s = 0.0
-        notes.append("no motionless start: bias 0, roll/pitch from the first second's accelerometer (unreliable)")
+        notes.append("no motionless start: bias 0, roll/pitch from the first second's accelerometer taken into "
+                     "the first sample's axes by the gyro (accelerations average out only roughly)")
     bias = gyro[sl].mean(axis=0) if static_s > 0 else np.zeros(3)
-    f = accel[sl].mean(axis=0)
+    if static_s > 0:
+        f = accel[sl].mean(axis=0)
+    else:
+        # In motion the body turns during the second: each sample's specific force is rotated into
+        # the first sample's axes by the gyro before averaging (a plain mean of a body spinning at
+        # 2 rad/s points anywhere: 58 deg of initial tilt error on a re-mounted BROAD trial).
+        R_0k = quat_to_matrix(integrate_gyro(np.array([1.0, 0.0, 0.0, 0.0]), t_ns[sl], gyro[sl]))
+        f = np.einsum("nij,nj->i", R_0k, accel[sl]) / R_0k.shape[0]
     up_b = f / np.linalg.norm(f)
     tilt, _ = Rotation.align_vectors([[0.0, 0.0, 1.0]], [up_b])  # body up -> world up, yaw arbitrary
     R_tilt = tilt.as_matrix()
@@ -158,8 +176,12 @@ def filter_setup(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, noise: G
     if note:
         init.notes.append(note)
         noise = dataclasses.replace(noise, warmup_psd=psd)
-    P0 = np.diag([np.radians(1.0) ** 2] * 2 + [np.radians(1.0 if truth_q0 is not None else 180.0) ** 2]
-                 + [max(noise.bias_instability, 1e-4) ** 2] * 3)
+    # Without a motionless start the first second's accelerometer carries the motion's accelerations
+    # (tilt sigma 10 deg) and the gyro's turn-on bias is unknown (0.5 deg/s, a consumer part's spread).
+    still_start = init.static_s > 0
+    tilt_sd = np.radians(1.0 if still_start else NO_STILL_TILT_DEG)
+    bias_sd = max(noise.bias_instability, 1e-4) if still_start else max(noise.bias_instability, NO_STILL_BIAS_RAD_S)
+    P0 = np.diag([tilt_sd**2] * 2 + [np.radians(1.0 if truth_q0 is not None else 180.0) ** 2] + [bias_sd**2] * 3)
     return FilterSetup(segs, motionless_mask(t_ns, segs), init, noise, P0)
 
 
@@ -179,7 +201,8 @@ def _entry(res) -> tuple:
 
 
 def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q0=None,
-                 peers: bool = True) -> tuple[dict, Initial, dict]:
+                 peers: bool = True, ahrs_config: AhrsConfig | None = AhrsConfig(),
+                 accel_noise_density: float | None = None) -> tuple[dict, Initial, dict]:
     """All estimators over one record: {name: (q (n,4), bias (n,3), sigma_rpy (n,3) or None, P_att or None)};
     with ``peers`` also VQF and imufusion where installed."""
     su = filter_setup(t_ns, gyro, accel, noise, truth_q0)
@@ -188,7 +211,18 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
     q_imu = integrate_gyro(quat_from_matrix(init.R0), t_ns, gyro - init.bias)
     out["imu_only"] = (q_imu, np.tile(init.bias, (t_ns.size, 1)), None)
     info = {}
-    for name, cfg in (("ahrs", FilterConfig(use_flow=False)), ("fused", FilterConfig(use_flow=True))):
+    if ahrs_config is not None:
+        v0_sd = 0.05 if init.static_s > 0 else NO_STILL_VELOCITY_M_S
+        ar = run_ahrs(t_ns, gyro, accel, init.R0, init.bias, P0, noise, still, ahrs_config,
+                      accel_noise_density=accel_noise_density, v0_sigma=v0_sd)
+        out["ahrs"] = _entry(ar.forward)
+        out["ahrs_smoothed"] = _entry(ar.smoothed)
+        info["ahrs"] = {"zero_velocity_updates": ar.zupt_updates, "velocity_updates": ar.velocity_updates,
+                        "mean_noise_scale": {"velocity": round(ar.velocity_noise_scale_mean, 3)},
+                        "max_noise_scale": {"velocity": round(ar.velocity_noise_scale_max, 3)},
+                        "noise_scale_cap": ahrs_config.adapt_cap}
+        info["ahrs_smoothed"] = {"method": "Rauch-Tung-Striebel over the forward filter's update epochs"}
+    for name, cfg in (("fused", FilterConfig(use_flow=True)),):
         if name == "fused" and flow is None:
             continue
         res = run_filter(t_ns, gyro, accel, init.R0, init.bias, P0, noise, cfg, flow, still)
@@ -198,20 +232,24 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                       "mean_noise_scale": {"accel": round(res.accel_noise_scale, 3)}}
         if cfg.use_flow:
             info[name]["mean_noise_scale"]["flow"] = round(res.flow_noise_scale, 3)
-        if name == "fused":
+        info[name]["max_noise_scale"] = {"accel": round(res.accel_noise_scale_max, 3)}
+        if cfg.use_flow:
+            info[name]["max_noise_scale"]["flow"] = round(res.flow_noise_scale_max, 3)
+        if cfg.use_flow:
+            sm = f"{name}_smoothed"
             R_end, b_end, P_end, source = final_prior(t_ns, gyro, accel, res, noise, su.segs)
             bwd = run_backward(t_ns, gyro, accel, R_end, b_end, P_end, noise, cfg, flow, still)
-            out["fused_smoothed"] = _entry(combine_two_filters(res, bwd, cfg.accel_tilt_floor_rad))
-            info["fused_smoothed"] = {"backward_prior": source, "flow_used_backward": bwd.flow_used,
+            out[sm] = _entry(combine_two_filters(res, bwd, cfg.accel_tilt_floor_rad))
+            info[sm] = {"backward_prior": source, "flow_used_backward": bwd.flow_used,
                                       "flow_rejected_backward": bwd.flow_rejected, "accel_used_backward": bwd.accel_used,
                                       "zero_rate_used_backward": bwd.zero_rate_used}
     out["imu_only"] = out["imu_only"] + (None,)
     if peers:
-        from pipeline.estimation.peers import run_imufusion, run_vqf
+        from pipeline.estimation.peers import run_imufusion, run_vqf, run_vqf_offline
 
         rate = 1e9 / float(np.median(np.diff(t_ns)))
         k = min(int(init.static_s * rate), t_ns.size - 1)
-        for name, fn in (("vqf", run_vqf), ("imufusion", run_imufusion)):
+        for name, fn in (("vqf", run_vqf), ("vqf_offline", run_vqf_offline), ("imufusion", run_imufusion)):
             res = fn(t_ns, gyro, accel, init.bias, init.R0, k)
             if res is not None:
                 out[name] = (res[0], res[1], None, None)
@@ -240,40 +278,109 @@ def tilt_errors(q_est: np.ndarray, q_true: np.ndarray) -> np.ndarray:
     return np.arccos(np.clip(np.sum(up_e * up_t, axis=1), -1.0, 1.0))
 
 
+#: The truth-IMU clock offsets searched when aligning the axes [s] (motion capture and IMU clocks are
+#: synchronised to a few milliseconds at best).
+ALIGN_MAX_OFFSET_S = 0.05
+ALIGN_OFFSET_STEP_S = 0.00025
+
+
+def _high_pass(w: np.ndarray, win: int) -> np.ndarray:
+    return w - uniform_filter1d(w, win, axis=0, mode="nearest")
+
+
 def truth_alignment(t_truth_ns: np.ndarray, q_truth: np.ndarray, t_ns: np.ndarray,
-                    gyro: np.ndarray) -> tuple[np.ndarray, float, int, float]:
+                    gyro: np.ndarray) -> tuple[np.ndarray, float, int, float, float]:
     """The constant rotation R (truth body axes -> IMU axes) that best maps the truth's body rates onto
     the gyro's (Kabsch, scipy's align_vectors, on high-passed rates: the gyro bias, constant or
-    drifting slowly, is taken out by the high-pass), its angle [deg], the number of rate samples used
-    and the angle's standard error [deg]. Motion capture tracks a marker body whose axes are set by hand, not the IMU's."""
+    drifting slowly, is taken out by the high-pass), its angle [deg], the number of rate samples used,
+    the angle's standard error [deg] and the truth-IMU clock offset [s] it was fitted at. Motion
+    capture tracks a marker body whose axes are set by hand, not the IMU's.
+
+    The clock offset is searched first (the one whose rates fit best, within ALIGN_MAX_OFFSET_S): a
+    few milliseconds between the clocks would otherwise read as a rotation of the axes, since w(t + d)
+    ~ w(t) + d dw/dt and a turning rate vector correlates with its derivative (measured on BROAD's
+    trials, already aligned by their authors: 0.6-1.6 deg found without the search). The offset is
+    reported, never applied to the truth."""
     tt = np.asarray(t_truth_ns, dtype=np.int64)
+    none = (np.eye(3), 0.0, 0, float("inf"), 0.0)
     if tt.size < 10:
-        return np.eye(3), 0.0, 0, float("inf")
+        return none
     Rt = Rotation.from_quat(q_truth, scalar_first=True)
     dt = np.diff(tt) * 1e-9
     ok = dt > 0
     w_truth = (Rt[:-1].inv() * Rt[1:]).as_rotvec()[ok] / dt[ok, None]  # body rates between samples
     tm = (tt[:-1] + np.diff(tt) // 2)[ok]
-    w_imu = np.stack([np.interp(tm, t_ns, gyro[:, i]) for i in range(3)], axis=1)
     # High-pass both (a centred 10-s mean removed): a bias that drifts after the still start would
     # otherwise read as a rotation of the axes (1.1 deg on a simulated warm-up flight).
     rate = 1e9 / float(np.median(np.diff(tm)))
     win = max(int(round(10.0 * rate)), 3)
-    w_truth = w_truth - uniform_filter1d(w_truth, win, axis=0, mode="nearest")
-    w_imu = w_imu - uniform_filter1d(w_imu, win, axis=0, mode="nearest")
+    w_truth = _high_pass(w_truth, win)
     use = np.linalg.norm(w_truth, axis=1) > 0.05  # rotations well above the gyro noise
     if use.sum() < 100:  # not enough rotation to tell the axes apart
-        return np.eye(3), 0.0, int(use.sum()), float("inf")
-    R, _ = Rotation.align_vectors(w_imu[use], w_truth[use])
-    # Its standard error: residual variance over the rates' excitation, sum(|w|^2 I - w w^T).
+        return none[:2] + (int(use.sum()),) + none[3:]
     wt = w_truth[use]
-    res = w_imu[use] - R.apply(wt)
+
+    def fit(offset_s: float):
+        tq = tm + int(round(offset_s * 1e9))
+        w_imu = np.stack([np.interp(tq, t_ns, gyro[:, i]) for i in range(3)], axis=1)
+        w_imu = _high_pass(w_imu, win)[use]
+        R, _ = Rotation.align_vectors(w_imu, wt)
+        return R, w_imu, float(np.mean((w_imu - R.apply(wt)) ** 2))
+
+    offsets = np.arange(-ALIGN_MAX_OFFSET_S, ALIGN_MAX_OFFSET_S + 1e-12, ALIGN_OFFSET_STEP_S)
+    # Coarse on the rate magnitudes (rotation-free), then the rotation fit near the best.
+    coarse = []
+    nt = np.linalg.norm(wt, axis=1)
+    for off in offsets[::8]:
+        tq = tm + int(round(off * 1e9))
+        wi = _high_pass(np.stack([np.interp(tq, t_ns, gyro[:, i]) for i in range(3)], axis=1), win)[use]
+        coarse.append(np.mean((np.linalg.norm(wi, axis=1) - nt) ** 2))
+    best = offsets[::8][int(np.argmin(coarse))]
+    fine = offsets[np.abs(offsets - best) <= 8 * ALIGN_OFFSET_STEP_S]
+    fits = [fit(off) for off in fine]
+    i = int(np.argmin([f[2] for f in fits]))
+    R, w_imu, _ = fits[i]
+    # Its standard error: residual variance over the rates' excitation, sum(|w|^2 I - w w^T).
+    res = w_imu - R.apply(wt)
     excitation = np.sum(wt**2) * np.eye(3) - wt.T @ wt
     sigma = np.sqrt(np.mean(res**2) * np.linalg.eigvalsh(np.linalg.inv(excitation)).max())
-    return R.as_matrix(), float(np.degrees(R.magnitude())), int(use.sum()), float(np.degrees(sigma))
+    return R.as_matrix(), float(np.degrees(R.magnitude())), int(use.sum()), float(np.degrees(sigma)), float(fine[i])
 
 
-def metrics(t_ns, q_est, q_true, P_att=None) -> dict:
+def rest_tilt_residual(t_ns: np.ndarray, accel: np.ndarray, segs, t_truth_ns: np.ndarray,
+                       q_truth: np.ndarray) -> float | None:
+    """RMS angle [deg] between the accelerometer's mean direction over each motionless segment and
+    the truth's vertical in its body axes there: at rest the accelerometer reads the vertical in the
+    IMU's own axes, an independent check of how the truth's axes sit on the IMU's (None: no rest
+    covered by the truth)."""
+    angles = []
+    for sg in segs:
+        mid = (sg.start_ns + sg.end_ns) // 2
+        if mid < t_truth_ns[0] or mid > t_truth_ns[-1]:
+            continue
+        f = accel[sg.start:sg.stop].mean(axis=0)
+        f = f / np.linalg.norm(f)
+        ok, q = interpolate_quaternions(t_truth_ns, q_truth, np.array([mid], dtype=np.int64))
+        if not ok[0]:
+            continue
+        up = Rotation.from_quat(q[0], scalar_first=True).inv().apply([0.0, 0.0, 1.0])
+        angles.append(np.arccos(np.clip(f @ up, -1.0, 1.0)))
+    return float(np.degrees(np.sqrt(np.mean(np.square(angles))))) if angles else None
+
+
+#: The truth's own attitude error [deg] added to the filters' covariance for NEES: optical motion
+#: capture gives orientation to ~0.1-0.2 deg (marker noise, body flex, the marker-to-IMU alignment);
+#: a simulated truth is exact, and the filters' sigmas there (0.3-1 deg) make the term negligible.
+TRUTH_SIGMA_DEG = 0.15
+
+
+def metrics(t_ns, q_est, q_true, P_att=None, truth_sigma_deg: float = TRUTH_SIGMA_DEG) -> dict:
+    """Errors of an estimate against the truth at the same stamps: RMSE and max of roll, pitch, yaw,
+    tilt and total angle [deg], heading drift [deg/min]; with the estimator's attitude covariance
+    ``P_att`` (body-frame error, rad^2) also the NEES (3 dof) and its tilt part (2 dof, the world
+    x/y components: what gravity observes, heading left out), each with the share inside its 95 %
+    bound. The truth's own error (``truth_sigma_deg``, isotropic) is added to P_att: NEES compares
+    the estimate with a reference that is itself uncertain."""
     e_rpy = np.degrees(euler_errors(q_est, q_true))
     e_vec = attitude_errors(q_est, q_true)
     total = np.degrees(np.linalg.norm(e_vec, axis=1))
@@ -289,7 +396,15 @@ def metrics(t_ns, q_est, q_true, P_att=None) -> dict:
         "heading_drift_deg_per_min": drift,
     }
     if P_att is not None:
-        nees = np.einsum("ni,nij,nj->n", e_vec, np.linalg.inv(P_att), e_vec)
+        P = P_att + np.eye(3) * np.radians(truth_sigma_deg) ** 2
+        nees = np.einsum("ni,nij,nj->n", e_vec, np.linalg.inv(P), e_vec)
         m["nees_mean"] = float(np.mean(nees))
         m["nees_inside_95"] = float(np.mean(nees < 7.815))  # chi-square 3 dof, 95 %
+        # Tilt: the error and covariance in world axes (the true body-to-world rotation), x and y.
+        Rt = Rotation.from_quat(q_true, scalar_first=True).as_matrix()
+        e_w = np.einsum("nij,nj->ni", Rt, e_vec)[:, :2]
+        P_w = (Rt @ P @ np.swapaxes(Rt, 1, 2))[:, :2, :2]
+        nees_t = np.einsum("ni,nij,nj->n", e_w, np.linalg.inv(P_w), e_w)
+        m["nees_tilt_inside_95"] = float(np.mean(nees_t < 5.991))  # chi-square 2 dof, 95 %
+        m["nees_truth_sigma_deg"] = truth_sigma_deg
     return m

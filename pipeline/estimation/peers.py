@@ -33,6 +33,20 @@ def run_vqf(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, bias0: np.nda
     return _align_heading(out["quat6D"], R0, k_align), out["bias"] + bias0
 
 
+def run_vqf_offline(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, bias0: np.ndarray, R0: np.ndarray,
+                    k_align: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """Offline VQF (``vqf.offlineVQF``: acausal, the whole record, forward and backward), 6-D, default
+    parameters, on the raw samples (it estimates its own bias; the still-start bias is not given to
+    it, as a user of the library would run it); (q, bias)."""
+    try:
+        from vqf import offlineVQF
+    except ImportError:
+        return None
+    dt = float(np.median(np.diff(t_ns))) * 1e-9
+    out = offlineVQF(np.ascontiguousarray(gyro, dtype=float), np.ascontiguousarray(accel, dtype=float), None, dt)
+    return _align_heading(out["quat6D"], R0, k_align), out["bias"]
+
+
 def run_imufusion(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, bias0: np.ndarray, R0: np.ndarray,
                   k_align: int) -> tuple[np.ndarray, np.ndarray] | None:
     """x-io Fusion AHRS (gain 0.5, ENU, acceleration rejection 10 deg); (q, bias = the still-start bias)."""

@@ -12,8 +12,9 @@ import pandas as pd
 from pipeline.estimation.fuse import attitude_errors
 from pipeline.so3 import interpolate_quaternions
 
-COLORS = {"truth": "black", "imu_only": "tab:red", "ahrs": "tab:blue", "fused": "tab:green",
-          "fused_smoothed": "tab:olive", "vqf": "tab:purple", "imufusion": "tab:brown"}
+COLORS = {"truth": "black", "imu_only": "tab:red", "ahrs": "tab:blue", "ahrs_smoothed": "tab:cyan",
+          "fused": "tab:green", "fused_smoothed": "tab:olive", "vqf": "tab:purple", "vqf_offline": "tab:pink",
+          "imufusion": "tab:brown"}
 MAX_POINTS = 4000  # per curve: enough for the eye, keeps the PNGs and the HTML small
 
 

@@ -10,6 +10,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from pipeline.estimation.eskf import FilterConfig, GyroNoise, run_filter
+from pipeline.estimation.fuse import ESTIMATORS
 from pipeline.formats.ingest import ingest
 from pipeline.sim.simulate import simulate
 from stages.flow import run_flow
@@ -44,16 +45,22 @@ def test_flow_fusion_beats_gyro_integration_under_an_unknown_bias(fused):
     total = {k: v["rmse_deg"]["total"] for k, v in r["estimators"].items()}
     print({k: round(v, 2) for k, v in total.items()},
           {k: v.get("nees_inside_95") for k, v in r["estimators"].items()})
-    assert set(total) == {"imu_only", "ahrs", "fused", "fused_smoothed", "vqf", "imufusion"}
+    assert set(total) == set(ESTIMATORS)
     assert total["fused"] <= 0.25 * min(total["vqf"], total["imufusion"])  # and the best peer AHRS
     assert total["imu_only"] > 5.0  # the drift really hurts
     assert total["fused"] <= 0.1 * total["imu_only"]  # measured 0.035
     # The smoother beats the forward filter (measured 1.37 vs 1.41 deg).
     assert total["fused_smoothed"] < total["fused"]
     # Consistency: share of samples whose attitude NEES is inside its 95 % bound; the issue asks 0.9.
-    # Measured 0.99 (fused), 0.92 (smoothed), 0.81 (ahrs, whose heading has no reference at all).
+    # Measured 1.00 (fused), 0.94 (smoothed), 0.98 (ahrs, whose heading has no reference at all).
     nees = {k: r["estimators"][k]["nees_inside_95"] for k in ("ahrs", "fused", "fused_smoothed")}
     assert nees["fused"] >= 0.9 and nees["fused_smoothed"] >= 0.9 and nees["ahrs"] >= 0.75, nees
+    # The gyro + accelerometer estimators hold the tilt in this accelerated multirotor flight
+    # (measured 1.8 / 1.0 deg; offline VQF 4.7) and their tilt is consistent (0.92 / 0.83).
+    tilt = {k: v["rmse_deg"]["tilt"] for k, v in r["estimators"].items()}
+    assert tilt["ahrs"] < 3.0 and tilt["ahrs_smoothed"] < 0.75 * tilt["ahrs"]
+    assert tilt["ahrs_smoothed"] < tilt["vqf_offline"]
+    assert r["estimators"]["ahrs"]["nees_tilt_inside_95"] >= 0.85
     assert r["estimators"]["fused"]["rmse_deg"]["yaw"] < 0.5 * r["estimators"]["imu_only"]["rmse_deg"]["yaw"]
     assert r["filters"]["fused"]["flow_used"] > 100
 
@@ -61,7 +68,7 @@ def test_flow_fusion_beats_gyro_integration_under_an_unknown_bias(fused):
 def test_outputs_carry_every_estimator_with_units(fused):
     flight, r = fused
     t = pq.read_table(flight / "attitude.parquet")
-    assert set(t.column("estimator").to_pylist()) == {"imu_only", "ahrs", "fused", "fused_smoothed", "vqf", "imufusion"}
+    assert set(t.column("estimator").to_pylist()) == set(ESTIMATORS)
     assert t.schema.field("roll").metadata[b"unit"] == b"rad"
     q = np.stack([t.column(c).to_numpy() for c in ("qw", "qx", "qy", "qz")], axis=1)
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)

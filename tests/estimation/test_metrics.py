@@ -36,11 +36,12 @@ def test_truth_in_other_axes_is_aligned_by_the_angular_rates():
     R_al = Rotation.from_rotvec(np.radians([3.0, -2.0, 1.5]))  # truth body axes -> IMU axes
     k = np.arange(0, n, 2)  # truth at 100 Hz
     q_truth = (R_imu[k] * R_al).as_quat(scalar_first=True)  # the marker body's attitude
-    R, angle, used, sigma = truth_alignment(t[k], q_truth, t, gyro)
+    R, angle, used, sigma, offset = truth_alignment(t[k], q_truth, t, gyro)
+    assert abs(offset) < 0.003  # the truth's own integration convention: half a sample
     assert sigma < 0.05
     assert used > 1000
     assert abs(angle - np.degrees(R_al.magnitude())) < 0.1
     assert np.degrees((Rotation.from_matrix(R) * R_al.inv()).magnitude()) < 0.1
     # Already in the IMU's axes: a few hundredths of a degree, below the 0.5-deg threshold for applying it.
-    _, angle0, _, _ = truth_alignment(t[k], R_imu[k].as_quat(scalar_first=True), t, gyro)
+    _, angle0, _, _, _ = truth_alignment(t[k], R_imu[k].as_quat(scalar_first=True), t, gyro)
     assert angle0 < 0.2

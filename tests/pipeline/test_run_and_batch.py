@@ -10,6 +10,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 
+from pipeline.estimation.fuse import ESTIMATORS
 from pipeline.sim.simulate import SimConfig, simulate
 from tests.conftest import short_flight
 from tests.test_cli import flightfuse
@@ -61,7 +62,7 @@ def test_attitude_mcap_decodes_with_the_reference_reader(run_dir):
         for schema, channel, message, ros_msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
             assert schema.name == "geometry_msgs/msg/PoseStamped"
             seen.setdefault(channel.topic, []).append(ros_msg)
-    assert set(seen) == {f"/flightfuse/{e}/pose" for e in ("imu_only", "ahrs", "fused", "fused_smoothed", "vqf", "imufusion")} | {"/truth/pose"}
+    assert set(seen) == {f"/flightfuse/{e}/pose" for e in ESTIMATORS} | {"/truth/pose"}
     first = att[att.estimator == "fused"].sort_values("t_ns").iloc[0]
     m = seen["/flightfuse/fused/pose"][0]
     assert m.header.frame_id == "world"
