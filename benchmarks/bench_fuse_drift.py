@@ -48,11 +48,12 @@ def main() -> None:
             run_flow(d)
         r = run_fuse(d, args.cache / "noise.yaml", out_dir=d / "fuse")
         tot = {k: v["rmse_deg"]["total"] for k, v in r["estimators"].items()}
-        peer = min(tot.get("vqf", float("inf")), tot.get("imufusion", float("inf")))
-        print(f"seed {seed}: " + ", ".join(f"{k} {v:.2f}" for k, v in tot.items())
+        tilt = {k: v["rmse_deg"]["tilt"] for k, v in r["estimators"].items()}
+        peer = min(tot.get(p, float("inf")) for p in ("vqf", "vqf_offline", "imufusion"))
+        print(f"seed {seed}: " + ", ".join(f"{k} {v:.2f} (tilt {tilt[k]:.2f})" for k, v in tot.items())
               + f" | fused/imu_only {tot['fused'] / tot['imu_only']:.2f}, fused/best peer {tot['fused'] / peer:.2f}"
-              + " | NEES inside 95 %: " + ", ".join(f"{k} {v['nees_inside_95']:.2f}" for k, v in r["estimators"].items()
-                                                  if "nees_inside_95" in v))
+              + " | NEES inside 95 %: " + ", ".join(f"{k} {v['nees_inside_95']:.2f} (tilt {v['nees_tilt_inside_95']:.2f})"
+                                                  for k, v in r["estimators"].items() if "nees_inside_95" in v))
 
 
 if __name__ == "__main__":

@@ -123,7 +123,7 @@ def simulate(
 
   flightfuse inspect damaged.bag      # a truncated or unindexed bag: what could still be read
 """)
-def inspect(log: Annotated[Path, typer.Argument(help="An MCAP file, a ROS 1 bag, a ROS 2 bag directory or a .db3 file.")]) -> None:
+def inspect(log: Annotated[Path, typer.Argument(help="An MCAP file, a ROS 1 bag, a ROS 2 bag directory, a .db3 file or a PX4 ULog (.ulg).")]) -> None:
     """Summarise a log like [i]rosbag info[/i]: topics, types, counts, rates, gaps and time span."""
     from pipeline.formats.summary import summarize
 
@@ -156,22 +156,27 @@ def inspect(log: Annotated[Path, typer.Argument(help="An MCAP file, a ROS 1 bag,
   flightfuse ingest recording.bag -o out/rec --imu-topic /mavros/imu/data_raw --camera-topic /cam/image_raw
 
   flightfuse ingest bag_dir/ -o out/b --camchain camchain-imucam.yaml
+
+  flightfuse ingest flight.ulg -o out/px4 --imu-instance 1   # a PX4 log, the second raw IMU
 """)
 def ingest(
-    log: Annotated[Path, typer.Argument(help="An MCAP file, a ROS 1 bag, a ROS 2 bag directory or a .db3 file.")],
+    log: Annotated[Path, typer.Argument(help="An MCAP file, a ROS 1 bag, a ROS 2 bag directory, a .db3 file or a PX4 ULog (.ulg).")],
     output: Annotated[Path, typer.Option("-o", "--output", help="The per-flight folder to write.")],
     imu_topic: Annotated[Optional[str], typer.Option(help="IMU topic (default: found by type sensor_msgs/Imu).")] = None,
     camera_topic: Annotated[Optional[str], typer.Option(help="Image or CompressedImage topic (default: by type).")] = None,
     truth_topic: Annotated[Optional[str], typer.Option(help="Ground truth: PoseStamped, PoseWithCovarianceStamped, TransformStamped, TFMessage or Odometry.")] = None,
     camchain: Annotated[Optional[Path], typer.Option(help="Kalibr camchain.yaml: intrinsics, T_cam_imu, timeshift_cam_imu.")] = None,
+    imu_instance: Annotated[Optional[int], typer.Option(help="PX4 ULog: the raw sensor_gyro/sensor_accel instance (multi_id) to take (default: the fastest IMU source).")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar, no warnings.")] = False,
 ) -> None:
-    """Normalise a log into imu.parquet, frames.parquet, camera.yaml, truth.parquet and meta.json."""
+    """Normalise a log into imu.parquet, frames.parquet, camera.yaml, truth.parquet and meta.json
+    (a PX4 ULog also gives px4_attitude.parquet, PX4's own estimate)."""
     from pipeline.formats.ingest import ingest as run
 
     warnings: list[str] = []
     with _progress(quiet, f"ingesting {log}") as advance:
-        meta = run(log, output, imu_topic, camera_topic, truth_topic, camchain, progress=advance, warn=warnings.append)
+        meta = run(log, output, imu_topic, camera_topic, truth_topic, camchain, progress=advance, warn=warnings.append,
+                   imu_instance=imu_instance)
     if not quiet:
         for w in warnings:
             console.print(f"[yellow]warning:[/yellow] {w}", highlight=False, soft_wrap=True)
@@ -183,6 +188,8 @@ def ingest(
         out.print(f"frames   {cam['frames']} at {cam['rate_hz']:.1f} Hz from {cam['topic']} ({cam['clock']} clock)")
     if meta["truth"]:
         out.print(f"truth    {meta['truth']['count']} poses from {meta['truth']['topic']}")
+    if meta.get("px4_attitude"):
+        out.print(f"px4      {meta['px4_attitude']['count']} attitudes from {meta['px4_attitude']['topic']} (PX4's estimate)")
     out.print(f"wrote    {output}/")
 
 

@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.errors import FlightfuseError
 from pipeline.estimation.noise import NoiseRequest, resolve
+from pipeline.formats.ingest import PX4_ATTITUDE
 from pipeline.calib.static_segments import static_segments
 from pipeline.estimation.fuse import estimate_all, metrics, rest_tilt_residual, truth_alignment
 from pipeline.so3 import interpolate_quaternions
@@ -50,6 +51,16 @@ def flow_measurements(fl) -> dict:
     return {"t0_ns": fl["t0_ns"].to_numpy(), "t1_ns": fl["t1_ns"].to_numpy(), "rotvec": fl[["rx", "ry", "rz"]].to_numpy(),
             "cov": fl[[f"cov_{i}{j}" for i in "xyz" for j in "xyz"]].to_numpy().reshape(-1, 3, 3),
             "ok": fl["ok"].to_numpy()}
+
+
+def px4_estimate(att, t_ns: np.ndarray) -> np.ndarray:
+    """PX4's own attitude (px4_attitude.parquet, from a ULog's vehicle_attitude) at the IMU's stamps:
+    slerp inside its span, its first / last value held outside (n, 4)."""
+    ta = att["t_ns"].to_numpy()
+    qa = att[["qw", "qx", "qy", "qz"]].to_numpy()
+    tc = np.clip(t_ns, ta[0], ta[-1])
+    _, q = interpolate_quaternions(ta, qa, tc)
+    return q
 
 
 def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None = None,
@@ -100,6 +111,9 @@ def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None
             alignment["not_applied_because"] = "the accelerometer at rest disagrees with the aligned truth"
     q0 = q_truth[0] if truth is not None else None
     est, init, info = estimate_all(t, g, a, noise, flow, q0, accel_noise_density=model.accel_white)
+    if (flight / PX4_ATTITUDE).exists():
+        est["px4_ekf2"] = (px4_estimate(pq.read_table(flight / PX4_ATTITUDE).to_pandas(), t), np.full((t.size, 3), np.nan),
+                           None, None)
 
     cols: dict[str, list] = {}
     for name, (q, bias, sig, _) in est.items():
@@ -165,7 +179,7 @@ def main() -> None:
 
     def one(name: str) -> str | None:
         flight, flow_dir, out = src / name, flow_root / name, dst / name
-        inputs = {n: file_digest(flight / n) for n in ("imu.parquet", "truth.parquet")}
+        inputs = {n: file_digest(flight / n) for n in ("imu.parquet", "truth.parquet", PX4_ATTITUDE)}
         inputs |= {"flow.parquet": file_digest(flow_dir / "flow.parquet"), "noise": file_digest(noise) if noise else None}
         key = flight_key("fuse", inputs, params, FUSE_CODE)
         if is_current(out, "fuse", key):

@@ -70,6 +70,9 @@ def run_report(flight: Path, out_dir: Path | None = None, flow_dir: Path | None 
              ("flow pairs ok", "-" if not metrics.get("flow") else f"{metrics['flow']['ok']} of {metrics['flow']['pairs']}"),
              ("exports", f"trajectory.tum ({best}), attitude.mcap ({', '.join(topics)})"),
              ("frames", "quaternions w,x,y,z body FLU -> world ENU; errors about body axes")]
+    if "px4_ekf2" in set(att["estimator"]):
+        facts.append(("px4_ekf2", "PX4's own attitude estimate (EKF2) from the log's vehicle_attitude: a peer "
+                                  "shown beside the others, not ground truth"))
     with atomic_path(out / "report.html", suffix=".html") as tmp:
         tmp.write_text(flight_report(name, metrics, images, facts))
     return summary_row(name, metrics, meta)

@@ -74,7 +74,7 @@ def test_ingest_refuses_a_non_log_without_output(tmp_path):
     bad = tmp_path / "x.mcap"
     bad.write_bytes(b"\x00" * 100)
     res = flightfuse("ingest", str(bad), "-o", str(tmp_path / "out"))
-    assert res.returncode == 2 and res.stderr.count("\n") == 1 and "not a ROS log" in res.stderr
+    assert res.returncode == 2 and res.stderr.count("\n") == 1 and "not a flight log" in res.stderr
     assert not (tmp_path / "out").exists()
 
 

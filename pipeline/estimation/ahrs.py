@@ -90,7 +90,8 @@ class AhrsConfig:
     adapt_spectral: bool = True
     adapt_lowpass_s: float = 1.5
     # [rad/sqrt(s)] about the world vertical: the bounded velocity reads a heading error as a
-    # rotated velocity, which holds only as far as the true velocity is zero.
+    # rotated velocity, which holds only as far as the true velocity is zero (scaling it with the
+    # velocity noise was tried: a free heading on a cruising multirotor made the smoothed tilt 2-4x worse).
     heading_noise: float = 0.05
 
 

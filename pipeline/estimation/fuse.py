@@ -30,7 +30,8 @@ NO_STILL_VELOCITY_M_S = 1.0
 
 
 #: Every estimator, in the order tables and plots show them: ours, then the peers (online, offline).
-ESTIMATORS = ("imu_only", "ahrs", "ahrs_smoothed", "fused", "fused_smoothed", "vqf", "vqf_offline", "imufusion")
+ESTIMATORS = ("imu_only", "ahrs", "ahrs_smoothed", "fused", "fused_smoothed", "vqf", "vqf_offline", "imufusion",
+              "px4_ekf2")
 
 
 @dataclass
@@ -181,8 +182,18 @@ def filter_setup(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, noise: G
     still_start = init.static_s > 0
     tilt_sd = np.radians(1.0 if still_start else NO_STILL_TILT_DEG)
     bias_sd = max(noise.bias_instability, 1e-4) if still_start else max(noise.bias_instability, NO_STILL_BIAS_RAD_S)
-    P0 = np.diag([tilt_sd**2] * 2 + [np.radians(1.0 if truth_q0 is not None else 180.0) ** 2] + [bias_sd**2] * 3)
-    return FilterSetup(segs, motionless_mask(t_ns, segs), init, noise, P0)
+    yaw_sd = np.radians(1.0 if truth_q0 is not None else 180.0)
+    return FilterSetup(segs, motionless_mask(t_ns, segs), init, noise, initial_covariance(init.R0, tilt_sd, yaw_sd, bias_sd))
+
+
+def initial_covariance(R0: np.ndarray, tilt_sd: float, yaw_sd: float, bias_sd: float) -> np.ndarray:
+    """The 6x6 covariance of (dtheta, db). Tilt and heading are world-frame notions: the body-frame
+    error covariance is R0^T diag R0, so that an IMU mounted x up (EuRoC) gets its heading uncertainty
+    about its x axis, not its z."""
+    P0 = np.zeros((6, 6))
+    P0[0:3, 0:3] = R0.T @ np.diag([tilt_sd**2, tilt_sd**2, yaw_sd**2]) @ R0
+    P0[3:6, 3:6] = np.eye(3) * bias_sd**2
+    return P0
 
 
 def ahrs_attitude(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, noise: GyroNoise) -> np.ndarray:
@@ -213,7 +224,12 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
     info = {}
     if ahrs_config is not None:
         v0_sd = 0.05 if init.static_s > 0 else NO_STILL_VELOCITY_M_S
-        ar = run_ahrs(t_ns, gyro, accel, init.R0, init.bias, P0, noise, still, ahrs_config,
+        # Without a magnetometer the heading is a gauge: it starts where it is said to start (from the
+        # truth, or zero) with 1 deg. A 180-deg prior lets the linearised filter invent heading from
+        # the velocity bound (30 deg of yaw walk at rest after a 5-s wiggle on a PX4 log).
+        tilt_sd = np.radians(1.0 if init.static_s > 0 else NO_STILL_TILT_DEG)
+        P0_ahrs = initial_covariance(init.R0, tilt_sd, np.radians(1.0), np.sqrt(P0[3, 3]))
+        ar = run_ahrs(t_ns, gyro, accel, init.R0, init.bias, P0_ahrs, noise, still, ahrs_config,
                       accel_noise_density=accel_noise_density, v0_sigma=v0_sd)
         out["ahrs"] = _entry(ar.forward)
         out["ahrs_smoothed"] = _entry(ar.smoothed)

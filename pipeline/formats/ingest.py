@@ -26,6 +26,7 @@ from pipeline.formats import messages as m
 from pipeline.formats.decode import (IMU_FIELDS, compressed_kind, decode_header_f64, deserialize, image_size_from_bytes,
                                      pose_from_message, stamp_ns)
 from pipeline.formats.open_log import open_log
+from pipeline.formats.summary import detect_format
 from pipeline.formats.records import Connection
 from pipeline.formats.timeline import choose_clocks, clean_series
 from pipeline.formats.tftree import StaticTfTree
@@ -201,18 +202,29 @@ def _camchain_override(path: Path) -> dict:
 
 def ingest(log: str | Path, out_dir: str | Path, imu_topic: str | None = None, camera_topic: str | None = None,
            truth_topic: str | None = None, camchain: str | Path | None = None,
-           progress: Callable[[float], None] | None = None, warn: Callable[[str], None] | None = None) -> dict:
-    """Normalise ``log`` into ``out_dir``; returns the ``meta.json`` content."""
+           progress: Callable[[float], None] | None = None, warn: Callable[[str], None] | None = None,
+           imu_instance: int | None = None) -> dict:
+    """Normalise ``log`` into ``out_dir``; returns the ``meta.json`` content. ``imu_instance``: for a
+    PX4 ULog, the raw sensor instance (multi_id) to take instead of the fastest source."""
     log = Path(log)
     out_dir = Path(out_dir)
     warn = warn or (lambda s: None)
-    scanner = open_log(log)
+    if detect_format(log) == "ulog":
+        if imu_topic or camera_topic or truth_topic:
+            raise LogFormatError(f"{log}: a ULog has no ROS topics; pick its IMU with --imu-instance")
+        fill = lambda tmp: _ingest_ulog(log, tmp, imu_instance, warn)  # noqa: E731
+    else:
+        if imu_instance is not None:
+            raise LogFormatError(f"{log}: --imu-instance is for PX4 ULog files; pick a ROS IMU with --imu-topic")
+        scanner = open_log(log)
+        fill = lambda tmp: _ingest_into(scanner, log, tmp, imu_topic, camera_topic, truth_topic,  # noqa: E731
+                                        camchain, progress, warn)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.ingest.", dir=out_dir.parent))
     try:
-        meta = _ingest_into(scanner, log, tmp, imu_topic, camera_topic, truth_topic, camchain, progress, warn)
+        meta = fill(tmp)
         out_dir.mkdir(parents=True, exist_ok=True)
-        for name in ("imu.parquet", "frames.parquet", "camera.yaml", "truth.parquet"):
+        for name in ("imu.parquet", "frames.parquet", "camera.yaml", "truth.parquet", PX4_ATTITUDE):
             if (out_dir / name).exists() and not (tmp / name).exists():
                 (out_dir / name).unlink()  # a stale output from an earlier ingest of another log
         for p in tmp.iterdir():
@@ -389,6 +401,67 @@ def _ingest_into(scanner, log: Path, tmp: Path, imu_topic, camera_topic, truth_t
     write_json(meta, tmp / "meta.json")
     if progress:
         progress(1.0)
+    return meta
+
+
+#: PX4's own attitude estimate (EKF2) from a ULog: a peer estimator, not ground truth.
+PX4_ATTITUDE = "px4_attitude.parquet"
+
+
+def _ingest_ulog(log: Path, tmp: Path, imu_instance: int | None, warn) -> dict:
+    """A PX4 ULog into the per-flight folder: imu.parquet, truth.parquet (SITL ground truth),
+    px4_attitude.parquet (PX4's estimate) and meta.json, all in FLU / ENU / ns."""
+    from pipeline.formats.ulog import read_ulog
+
+    c = read_ulog(log, imu_instance)
+    zeros = np.zeros(c.t_ns.size, np.int64)
+    t_imu, vals, imu_stats = clean_series(c.t_ns, zeros, np.hstack([c.gyro, c.accel]), ("header", 0, "sample time"))
+    write_table(pa.table({"t_ns": t_imu, **{name: vals[:, i] for i, name in enumerate(IMU_FIELDS)}}),
+                tmp / "imu.parquet", IMU_UNITS,
+                metadata={"topic": c.imu_source["topics"], "frame": "body FLU (converted from PX4's FRD)",
+                          "clock": "sample time (microseconds since boot)"})
+    truth_meta = None
+    if c.truth is not None:
+        tt, q, p = c.truth
+        t_truth, tv, truth_stats = clean_series(tt, np.zeros(tt.size, np.int64), np.hstack([q, p]),
+                                                ("header", 0, "sample time"))
+        names = ("qw", "qx", "qy", "qz", "px", "py", "pz")
+        write_table(pa.table({"t_ns": t_truth, **{k: tv[:, i] for i, k in enumerate(names)}}), tmp / "truth.parquet",
+                    TRUTH_UNITS, metadata={"topic": "vehicle_attitude_groundtruth", "frame": "FLU -> ENU (from FRD -> NED)"})
+        truth_meta = {"topic": "vehicle_attitude_groundtruth (+ vehicle_local_position_groundtruth)",
+                      "type": "px4/vehicle_attitude_groundtruth", **truth_stats}
+    px4_meta = None
+    if c.px4_attitude is not None and c.px4_attitude[0].size:
+        ta, qa = c.px4_attitude
+        t_att, qv, att_stats = clean_series(ta, np.zeros(ta.size, np.int64), qa, ("header", 0, "sample time"))
+        write_table(pa.table({"t_ns": t_att, **{k: qv[:, i] for i, k in enumerate(("qw", "qx", "qy", "qz"))}}),
+                    tmp / PX4_ATTITUDE, {"t_ns": "ns", "qw": "1", "qx": "1", "qy": "1", "qz": "1"},
+                    metadata={"topic": "vehicle_attitude", "frame": "FLU -> ENU (from FRD -> NED)",
+                              "note": "PX4's own estimate (EKF2), not ground truth"})
+        px4_meta = {"topic": "vehicle_attitude", **att_stats}
+    for w in c.warnings + _unit_sanity(vals):
+        warn(w)
+    meta = {
+        "flightfuse_version": __version__,
+        "source": {"path": str(log), "sha256": file_sha256(log), "size_bytes": c.size_bytes},
+        "format": "ulog",
+        "topics": [{"topic": f"{t.name}[{t.multi_id}]", "type": f"px4/{t.name}", "encoding": "ulog", "count": t.count,
+                    "declared": None} for t in c.topics],
+        "imu": {"topic": c.imu_source["topics"], "clock": "sample time", "source": c.imu_source, **imu_stats},
+        "camera": None,
+        "truth": truth_meta,
+        "px4_attitude": px4_meta,
+        "undecodable": {},
+        "read": {"truncated": c.complete_bytes < c.size_bytes and not c.corrupt, "indexed": True,
+                 "complete_bytes": c.complete_bytes, "lost_bytes": c.size_bytes - c.complete_bytes if not c.corrupt else 0,
+                 "corrupt_chunks": int(c.corrupt), "recovered_from_partial_chunk": 0},
+        "clocks": {"imu": {"clock": "sample time", "offset_ns": 0, "why": "PX4 stamps every sample (timestamp_sample "
+                                                                          "where logged) on one boot clock"}},
+        "conversion": {"body": "FRD -> FLU: y and z negated", "earth": "NED -> ENU: x and y swapped, z negated",
+                       "time": "microseconds since boot -> nanoseconds"},
+        "warnings": c.warnings + _unit_sanity(vals),
+    }
+    write_json(meta, tmp / "meta.json")
     return meta
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import LogFormatError
+from pipeline.formats.ulog import is_ulog
 
 
 @dataclass(frozen=True)
@@ -65,7 +66,22 @@ def detect_format(path: Path) -> str:
         raise LogFormatError(f"{path}: ROS bag version {head[9:12].decode(errors='replace')} is not supported (only 2.0)")
     if head.startswith(b"SQLite format 3\x00"):
         return "ros2-db3"
-    raise LogFormatError(f"{path}: not a ROS log (MCAP, ROS 1 bag or ROS 2 bag); it starts with {head[:12]!r}")
+    if head.startswith(b"ULog"):
+        if not is_ulog(head):
+            raise LogFormatError(f"{path}: a ULog file of an unknown version ({head[:8]!r})")
+        return "ulog"
+    raise LogFormatError(f"{path}: not a flight log (MCAP, ROS 1 bag, ROS 2 bag or PX4 ULog); it starts with {head[:12]!r}")
+
+
+def _timing(t: np.ndarray) -> tuple[float, int, float]:
+    """Rate [Hz] from the median interval, gaps (intervals over 1.5 of it) and the largest interval [s]."""
+    if t.size < 2:
+        return 0.0, 0, 0.0
+    dt = np.diff(t)
+    med = float(np.median(dt))
+    if med <= 0:
+        return 0.0, 0, float(dt.max() * 1e-9)
+    return 1e9 / med, int(np.count_nonzero(dt > 1.5 * med)), float(dt.max() * 1e-9)
 
 
 def summarize(path: str | Path) -> LogSummary:
@@ -73,6 +89,8 @@ def summarize(path: str | Path) -> LogSummary:
     from pipeline.formats.open_log import open_log
 
     path = Path(path)
+    if detect_format(path) == "ulog":
+        return _summarize_ulog(path)
     scanner = open_log(path)
     times: dict[int, list[np.ndarray]] = {}
     for batch in scanner.batches():
@@ -86,14 +104,7 @@ def summarize(path: str | Path) -> LogSummary:
     topics = []
     for (topic, msgtype), arrs in per_topic.items():
         t = np.sort(np.concatenate(arrs)) if arrs else np.zeros(0, np.int64)
-        rate = gaps = 0
-        largest = 0.0
-        if t.size > 1:
-            dt = np.diff(t)
-            med = float(np.median(dt))
-            rate = 1e9 / med if med > 0 else 0.0
-            gaps = int(np.count_nonzero(dt > 1.5 * med)) if med > 0 else 0
-            largest = float(dt.max() * 1e-9)
+        rate, gaps, largest = _timing(t)
         topics.append(TopicSummary(topic, msgtype, int(t.size), declared.get(topic), int(t[0]) if t.size else 0,
                                    int(t[-1]) if t.size else 0, float(rate), gaps, largest))
     if not topics:
@@ -103,3 +114,23 @@ def summarize(path: str | Path) -> LogSummary:
     ends = [t.last_ns for t in topics if t.count]
     return LogSummary(str(path), rep.format, min(starts) if starts else 0, max(ends) if ends else 0, tuple(topics),
                       rep.size_bytes, rep.truncated, rep.indexed, tuple(rep.warnings))
+
+
+def _summarize_ulog(path: Path) -> LogSummary:
+    """A ULog's topics (``name[multi_id]``, type ``px4/name``) with counts and rates, as pyulog reads them."""
+    from pipeline.formats.ulog import read_ulog_topics
+
+    topics_raw, size, complete, warnings, truncated = read_ulog_topics(path)
+    topics = []
+    for name, multi_id, t_ns in topics_raw:
+        rate, gaps, largest = _timing(t_ns)
+        stamped = t_ns[t_ns > 0]  # some topics log a first message stamped 0 (before the clock)
+        topics.append(TopicSummary(f"{name}[{multi_id}]", f"px4/{name}", int(t_ns.size), None,
+                                   int(stamped[0]) if stamped.size else 0, int(stamped[-1]) if stamped.size else 0,
+                                   rate, gaps, largest))
+    if not topics:
+        raise LogFormatError(f"{path}: the ULog holds no logged topics")
+    starts = [t.first_ns for t in topics if t.first_ns]
+    ends = [t.last_ns for t in topics if t.last_ns]
+    return LogSummary(str(path), "ulog", min(starts) if starts else 0, max(ends) if ends else 0, tuple(topics),
+                      size, truncated, True, tuple(warnings))

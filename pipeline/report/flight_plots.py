@@ -14,7 +14,7 @@ from pipeline.so3 import interpolate_quaternions
 
 COLORS = {"truth": "black", "imu_only": "tab:red", "ahrs": "tab:blue", "ahrs_smoothed": "tab:cyan",
           "fused": "tab:green", "fused_smoothed": "tab:olive", "vqf": "tab:purple", "vqf_offline": "tab:pink",
-          "imufusion": "tab:brown"}
+          "imufusion": "tab:brown", "px4_ekf2": "tab:gray"}
 MAX_POINTS = 4000  # per curve: enough for the eye, keeps the PNGs and the HTML small
 
 

@@ -45,7 +45,7 @@ def test_flow_fusion_beats_gyro_integration_under_an_unknown_bias(fused):
     total = {k: v["rmse_deg"]["total"] for k, v in r["estimators"].items()}
     print({k: round(v, 2) for k, v in total.items()},
           {k: v.get("nees_inside_95") for k, v in r["estimators"].items()})
-    assert set(total) == set(ESTIMATORS)
+    assert set(total) == set(ESTIMATORS) - {"px4_ekf2"}
     assert total["fused"] <= 0.25 * min(total["vqf"], total["imufusion"])  # and the best peer AHRS
     assert total["imu_only"] > 5.0  # the drift really hurts
     assert total["fused"] <= 0.1 * total["imu_only"]  # measured 0.035
@@ -68,7 +68,7 @@ def test_flow_fusion_beats_gyro_integration_under_an_unknown_bias(fused):
 def test_outputs_carry_every_estimator_with_units(fused):
     flight, r = fused
     t = pq.read_table(flight / "attitude.parquet")
-    assert set(t.column("estimator").to_pylist()) == set(ESTIMATORS)
+    assert set(t.column("estimator").to_pylist()) == set(ESTIMATORS) - {"px4_ekf2"}
     assert t.schema.field("roll").metadata[b"unit"] == b"rad"
     q = np.stack([t.column(c).to_numpy() for c in ("qw", "qx", "qy", "qz")], axis=1)
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)

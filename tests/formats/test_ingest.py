@@ -266,7 +266,7 @@ def test_accelerometer_in_g_is_flagged(tmp_path):
 
 
 @pytest.mark.parametrize("content,message", [
-    (b"", "empty"), (b"just some text\n" * 10, "not a ROS log"), (b"#ROSBAG V1.2\n" + bytes(100), "not supported"),
+    (b"", "empty"), (b"just some text\n" * 10, "not a flight log"), (b"#ROSBAG V1.2\n" + bytes(100), "not supported"),
     (b"\x89MCAP0\r\n", "truncated before any message"),
 ])
 def test_bad_files_are_refused_with_a_clear_message(tmp_path, content, message):

@@ -62,7 +62,7 @@ def test_attitude_mcap_decodes_with_the_reference_reader(run_dir):
         for schema, channel, message, ros_msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
             assert schema.name == "geometry_msgs/msg/PoseStamped"
             seen.setdefault(channel.topic, []).append(ros_msg)
-    assert set(seen) == {f"/flightfuse/{e}/pose" for e in ESTIMATORS} | {"/truth/pose"}
+    assert set(seen) == {f"/flightfuse/{e}/pose" for e in ESTIMATORS if e != "px4_ekf2"} | {"/truth/pose"}
     first = att[att.estimator == "fused"].sort_values("t_ns").iloc[0]
     m = seen["/flightfuse/fused/pose"][0]
     assert m.header.frame_id == "world"
