@@ -1,5 +1,5 @@
 # The reproducible pipeline. Each stage is a thin module in stages/ that processes every flight
-# listed in params.yaml into its own folder under the stage's output directory (persist: true keeps
+# (every log found in params.yaml's `logs:` folders) into its own folder under the stage's output directory (persist: true keeps
 # the other flights' results, and a per-flight key skips flights whose inputs did not change).
 # Outputs are git-ignored and cached by DVC.
 stages:
@@ -23,7 +23,9 @@ stages:
       - pipeline/formats
       - data/sample/static.mcap
       - data/sample/flight.mcap
+      - data/logs                # users' logs, never a DVC output: dropping one in processes it alone
     params:
+      - logs
       - calibration
       - flights
       - ingest
@@ -49,6 +51,7 @@ stages:
       - pipeline/vision
       - data/flights
     params:
+      - logs
       - flights
       - flow
     outs:
@@ -63,6 +66,7 @@ stages:
       - data/flow
       - data/calib
     params:
+      - logs
       - flights
       - fuse
     outs:
@@ -78,6 +82,7 @@ stages:
       - data/fuse
       - data/calib
     params:
+      - logs
       - flights
       - report
     outs:

@@ -1,11 +1,14 @@
 # Parameters of every DVC stage. A stage depends on its own section (and on `flights` /
 # `calibration`), so changing one section reruns that stage and what follows it; inside a stage,
 # flights whose inputs and parameters did not change are skipped (a per-flight key).
-calibration:              # the static calibration log (omit it: fuse uses the flight's own still parts)
+logs:                     # folders of flight logs, found by content (MCAP, ROS 1 / ROS 2 bag, PX4 ULog);
+  - data/sample            # name = file stem. To add flights, drop their logs into data/logs/ and run
+  - data/logs              # `dvc repro`: only the new ones are processed
+calibration:              # the static calibration log, not a flight (omit it: fuse uses the flights' own still parts)
   name: static
   log: data/sample/static.mcap
-flights:                  # name: log   (or name: {log, imu_topic, camera_topic, truth_topic, camchain})
-  flight: data/sample/flight.mcap
+flights: {}               # per-flight overrides only, by name: {imu_topic, camera_topic, truth_topic, camchain,
+                          # imu_instance}; or name: path for a log kept outside the logs folders
 simulate:
   out_dir: data/sample
   static:                 # calibration log: motionless, level IMU

@@ -25,6 +25,44 @@ def load_params(section: str, path: str | Path = "params.yaml", default=_REQUIRE
     return params[section]
 
 
+def flight_logs(path: str | Path = "params.yaml") -> dict[str, dict]:
+    """Every flight: name -> {log, imu_topic, camera_topic, truth_topic, camchain, imu_instance}.
+
+    The logs are found by content in the folders of ``logs:`` (a folder or a list; a file or ROS 2 bag
+    directory whose content is an MCAP, ROS 1 bag, ROS 2 bag or PX4 ULog; name = file stem), the
+    calibration log left out; ``flights:`` adds per-flight overrides by name (or ``name: path`` for a
+    log kept elsewhere). Adding a flight is dropping its log into a logs folder."""
+    from pipeline.errors import LogFormatError
+    from pipeline.formats.summary import detect_format
+
+    folders = load_params("logs", path, default=[]) or []
+    folders = [folders] if isinstance(folders, str) else list(folders)
+    cal = load_params("calibration", path, default=None) or {}
+    cal_log = Path(cal["log"]).resolve() if cal.get("log") else None
+    found: dict[str, dict] = {}
+    for folder in folders:
+        folder = Path(folder)
+        if not folder.is_dir():
+            continue
+        for p in sorted(folder.iterdir()):
+            if p.name.startswith(".") or (cal_log is not None and p.resolve() == cal_log):
+                continue
+            try:
+                detect_format(p)
+            except LogFormatError:
+                continue  # not a log (a README, a truth.json beside a simulated log)
+            name = p.name if p.is_dir() else p.stem
+            if name in found:
+                raise FlightfuseError(f"two logs named {name!r}: {found[name]['log']} and {p} (rename one)")
+            found[name] = {"log": str(p)}
+    for name, entry in (load_params("flights", path, default={}) or {}).items():
+        entry = {"log": entry} if isinstance(entry, str) else dict(entry or {})
+        if "log" not in entry and name not in found:
+            raise FlightfuseError(f"params.yaml flights: {name!r} has overrides but no log in the logs folders")
+        found[name] = found.get(name, {}) | entry
+    return found
+
+
 def run_stage(main: Callable[[], None]) -> None:
     """Run a stage's main; a user error is one line on stderr and exit code 2, anything else one line
     and exit code 1 (``FLIGHTFUSE_DEBUG=1`` shows the traceback)."""

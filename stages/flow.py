@@ -20,7 +20,7 @@ from pipeline.tables import atomic_path, write_table
 from pipeline.vision.decode import to_gray
 from pipeline.vision.flow import CameraModel, FlowConfig, compute_flow, finish_flow, measure_pairs
 from pipeline.vision.gyro_prior import GyroAttitude, TiltPrior, initial_tilt, static_bias
-from stages.common import file_digest, flight_key, is_current, load_params, prune, run_flights, run_stage, write_key
+from stages.common import file_digest, flight_key, flight_logs, is_current, load_params, prune, run_flights, run_stage, write_key
 
 FLOW_UNITS = {"t0_ns": "ns", "t1_ns": "ns", "rx": "rad", "ry": "rad", "rz": "rad", "residual_px": "px",
               "gyro_disagreement_deg": "deg", **{f"cov_{a}{b}": "rad^2" for a in "xyz" for b in "xyz"}}
@@ -153,7 +153,7 @@ def flow_inputs(flight: Path) -> dict:
 
 def main() -> None:
     params = load_params("flow")
-    flights = sorted(load_params("flights"))
+    flights = sorted(flight_logs())
     src, dst = Path(params.get("input", "data/flights")), Path(params.get("output", "data/flow"))
     prune(dst, "flow", set(flights))
 

@@ -19,7 +19,7 @@ from pipeline.calib.static_segments import static_segments
 from pipeline.estimation.fuse import estimate_all, metrics, rest_tilt_residual, truth_alignment
 from pipeline.so3 import interpolate_quaternions
 from pipeline.tables import write_json, write_table
-from stages.common import file_digest, flight_key, is_current, load_params, prune, run_flights, run_stage, write_key
+from stages.common import file_digest, flight_key, flight_logs, is_current, load_params, prune, run_flights, run_stage, write_key
 
 ATT_UNITS = {"t_ns": "ns", "roll": "rad", "pitch": "rad", "yaw": "rad", "bias_x": "rad/s", "bias_y": "rad/s",
              "bias_z": "rad/s", "sigma_roll": "rad", "sigma_pitch": "rad", "sigma_yaw": "rad"}
@@ -171,7 +171,7 @@ FUSE_CODE = ("stages/fuse.py", "pipeline/estimation", "pipeline/calib", "pipelin
 
 def main() -> None:
     params = load_params("fuse")
-    flights = sorted(load_params("flights"))
+    flights = sorted(flight_logs())
     src, flow_root = Path(params.get("input", "data/flights")), Path(params.get("flow", "data/flow"))
     dst = Path(params.get("output", "data/fuse"))
     noise = Path(params["noise"]) if params.get("noise") else None

@@ -8,21 +8,19 @@ import os
 from pathlib import Path
 
 from pipeline.formats.ingest import ingest
-from stages.common import flight_key, is_current, load_params, prune, run_flights, run_stage, write_key
+from stages.common import flight_key, flight_logs, is_current, load_params, prune, run_flights, run_stage, write_key
 
 INGEST_CODE = ("stages/ingest.py", "pipeline/formats")
 
 
 def log_entries() -> dict[str, dict]:
-    """name -> {log, imu_topic, camera_topic, truth_topic, camchain}: the calibration log (as
-    ``calibration.name``) and the flights."""
+    """name -> {log, imu_topic, camera_topic, truth_topic, camchain, imu_instance}: the calibration log
+    (as ``calibration.name``) and every flight (stages.common.flight_logs)."""
     entries = {}
     cal = load_params("calibration", default=None)
     if cal and cal.get("log"):
         entries[cal.get("name", "static")] = {"log": cal["log"]}
-    for name, entry in (load_params("flights", default={}) or {}).items():
-        entries[name] = entry if isinstance(entry, dict) else {"log": entry}
-    return entries
+    return entries | flight_logs()
 
 
 def log_stat(path: str) -> dict:
@@ -49,7 +47,8 @@ def main() -> None:
             return None
         meta = ingest(entry["log"], root / name, imu_topic=entry.get("imu_topic"),
                       camera_topic=entry.get("camera_topic"), truth_topic=entry.get("truth_topic"),
-                      camchain=entry.get("camchain"), warn=lambda w: print(f"ingest {name}: warning: {w}"))
+                      camchain=entry.get("camchain"), imu_instance=entry.get("imu_instance"),
+                      warn=lambda w: print(f"ingest {name}: warning: {w}"))
         write_key(root / name, "ingest", key)
         frames = meta["camera"]["frames"] if meta["camera"] else 0
         return f"{entry['log']} -> {root / name}/ ({meta['imu']['count']} IMU samples, {frames} frames)"

@@ -17,7 +17,7 @@ from pipeline.report.exports import write_attitude_mcap, write_tum
 from pipeline.report.flight_plots import plot_attitude, plot_batch_rmse, plot_bias, plot_errors
 from pipeline.report.html import batch_report, flight_report
 from pipeline.tables import atomic_path, write_json, write_table
-from stages.common import (file_digest, flight_key, is_current, load_params, prune, run_flights, run_stage,
+from stages.common import (file_digest, flight_logs, flight_key, is_current, load_params, prune, run_flights, run_stage,
                            write_key)
 
 REPORT_CODE = ("stages/report.py", "pipeline/report")
@@ -117,7 +117,7 @@ def write_batch_report(root: Path, rows: list[dict], failures: list[tuple[str, s
 
 def main() -> None:
     params = load_params("report")
-    flights = sorted(load_params("flights"))
+    flights = sorted(flight_logs())
     src = Path(params.get("input", "data/flights"))
     flow_root, fuse_root = Path(params.get("flow", "data/flow")), Path(params.get("fuse", "data/fuse"))
     calib = Path(params.get("calib", "data/calib"))

@@ -47,6 +47,8 @@ def repo(tmp_path_factory) -> Path:
     params = yaml.safe_load((REPO / "params.yaml").read_text())
     params["simulate"].update(SMALL)
     (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    (root / "data" / "logs").mkdir(parents=True)
+    shutil.copy(REPO / "data" / "logs" / "README.md", root / "data" / "logs" / "README.md")
     subprocess.run(["git", "init", "-q"], cwd=root, check=True)
     return root
 
@@ -72,15 +74,28 @@ def test_a_fuse_parameter_reruns_fuse_and_report_only(repo):
     assert '"noise_source": "datasheet"' in (repo / "data/metrics.json").read_text()
 
 
-def test_a_new_flight_is_the_only_one_processed(repo):
-    shutil.copy(repo / "data/sample/flight.mcap", repo / "data/sample/second.mcap")
-    params = yaml.safe_load((repo / "params.yaml").read_text())
-    params["flights"]["second"] = "data/sample/second.mcap"
-    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+PX4_LOG = REPO.parent / "shared" / "data" / "px4" / "sample_px4_events.ulg"
+
+
+def test_a_log_dropped_into_data_logs_is_the_only_one_processed(repo):
+    """Adding flights is one step: a log into data/logs/ (any format, found by content), then
+    `dvc repro`; params.yaml is not touched, and the other flights are skipped."""
+    shutil.copy(repo / "data/sample/flight.mcap", repo / "data/logs/second.mcap")
+    new = {"second"}
+    if PX4_LOG.exists():
+        shutil.copy(PX4_LOG, repo / "data/logs/px4flight.ulg")
+        new.add("px4flight")
     res = dvc(repo, "repro")
     assert {"ingest", "flow", "fuse", "report"} <= ran(res)
     out = res.stdout
     assert "ingest: 2 flight(s) unchanged, skipped" in out  # the calibration log and the first flight
     assert "flow: 1 flight(s) unchanged, skipped" in out and "fuse: 1 flight(s) unchanged, skipped" in out
     assert "allan: data/flights/static unchanged, skipped" in out
-    assert (repo / "data/report/second/report.html").exists()
+    for name in new:
+        assert (repo / f"data/report/{name}/report.html").exists()
+    assert (repo / "data/logs/second.mcap").exists()  # the user's logs are never touched
+    if "px4flight" in new:
+        import pyarrow.parquet as pq
+
+        att = pq.read_table(repo / "data/fuse/px4flight/attitude.parquet", columns=["estimator"])
+        assert "px4_ekf2" in set(att.column("estimator").to_pylist())
