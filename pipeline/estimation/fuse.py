@@ -114,9 +114,11 @@ def initialise(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, truth_q0: 
     tilt, _ = Rotation.align_vectors([[0.0, 0.0, 1.0]], [up_b])  # body up -> world up, yaw arbitrary
     R_tilt = tilt.as_matrix()
     if truth_q0 is not None:
-        yaw_truth = Rotation.from_quat(truth_q0, scalar_first=True).as_euler("ZYX")[0]
-        yaw_tilt = Rotation.from_matrix(R_tilt).as_euler("ZYX")[0]
-        R0 = Rotation.from_euler("z", yaw_truth - yaw_tilt).as_matrix() @ R_tilt
+        # The rotation about world up that best takes R_tilt onto the truth (not Euler yaw angles,
+        # which are undefined for an IMU mounted x up: EuRoC's, at gimbal lock in ZYX).
+        dR = Rotation.from_quat(truth_q0, scalar_first=True).as_matrix() @ R_tilt.T
+        yaw = np.arctan2(dR[1, 0] - dR[0, 1], dR[0, 0] + dR[1, 1])
+        R0 = Rotation.from_euler("z", yaw).as_matrix() @ R_tilt
         heading = "first ground-truth sample"
     else:
         R0 = R_tilt

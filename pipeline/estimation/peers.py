@@ -15,9 +15,10 @@ from pipeline.constants import GRAVITY
 
 def _align_heading(q: np.ndarray, R0: np.ndarray, k: int) -> np.ndarray:
     """Rotate world-frame quaternions about world z so that the yaw at sample ``k`` is R0's."""
-    yaw_ref = Rotation.from_matrix(R0).as_euler("ZYX")[0]
-    yaw_k = Rotation.from_quat(q[k], scalar_first=True).as_euler("ZYX")[0]
-    Rz = Rotation.from_euler("z", yaw_ref - yaw_k)
+    # The rotation about world up that best takes sample k onto R0 (Euler yaw is undefined for an
+    # IMU mounted x up).
+    dR = R0 @ Rotation.from_quat(q[k], scalar_first=True).as_matrix().T
+    Rz = Rotation.from_euler("z", np.arctan2(dR[1, 0] - dR[0, 1], dR[0, 0] + dR[1, 1]))
     return (Rz * Rotation.from_quat(q, scalar_first=True)).as_quat(scalar_first=True)
 
 
