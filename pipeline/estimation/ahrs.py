@@ -89,9 +89,14 @@ class AhrsConfig:
     adapt_cap: float = 1e4
     adapt_spectral: bool = True
     adapt_lowpass_s: float = 1.5
-    # [rad/sqrt(s)] about the world vertical: the bounded velocity reads a heading error as a
-    # rotated velocity, which holds only as far as the true velocity is zero (scaling it with the
-    # velocity noise was tried: a free heading on a cruising multirotor made the smoothed tilt 2-4x worse).
+    # Whether the velocity updates may correct the heading. A heading error rotates the true
+    # velocity, which the bound v ~ 0 then reads as an error: real information when the heading is
+    # bad anyway (no motionless start, so the vertical gyro bias is unknown and the gyro heading
+    # drifts by degrees a minute: EuRoC's smoothed tilt 0.57 deg with it, 1.45 without), spurious when
+    # the gyro heading is good (a motionless start measured the bias: on the demo's survey at several
+    # m/s it turned the heading 15 deg). "auto": only without a motionless start (run_ahrs's
+    # ``still_start``). heading_noise [rad/sqrt(s)] about the world vertical applies when it is on.
+    velocity_heading: str = "auto"  # auto | on | off
     heading_noise: float = 0.05
 
 
@@ -124,62 +129,100 @@ def _att_bias_block(P9, out):
 
 
 @numba.njit(cache=True)
-def _propagate(R, v, b, ba, P, w, f, dt, q_ang, q_vel, q_bias, q_abias, q_head, Phi, track_phi, S):
+def _rows_F(A, B, C, D, X, out):
+    """out = F X for F = [[A, 0, B, 0], [C, I, 0, D], [0, 0, I, 0], [0, 0, 0, I]] (3x3 blocks) and a
+    12-column X: only the attitude and velocity rows change (about 1/8 of a dense product)."""
+    ncol = X.shape[1]
+    for c in range(ncol):
+        for r in range(3):
+            a = 0.0
+            v = X[3 + r, c]
+            for k in range(3):
+                a += A[r, k] * X[k, c] + B[r, k] * X[6 + k, c]
+                v += C[r, k] * X[k, c] + D[r, k] * X[9 + k, c]
+            out[r, c] = a
+            out[3 + r, c] = v
+        for r in range(6, NX):
+            out[r, c] = X[r, c]
+
+
+@numba.njit(cache=True)
+def _propagate(R, v, b, ba, P, w, f, dt, q_ang, q_vel, q_bias, q_abias, q_head, Phi, track_phi, S, W):
     """One IMU step of dt with the rate ``w`` and specific force ``f`` held over it: nominal (R, v) and
-    the 9x9 covariance, and Phi <- F Phi when tracked."""
-    phi = np.empty(3)
-    for i in range(3):
-        phi[i] = (w[i] - b[i]) * dt
-    dR, Jr = S[0], S[1]
+    the 12x12 covariance P <- F P F^T + Q, and Phi <- F Phi when tracked, with
+
+        F = [[dR^T, 0, -Jr dt, 0], [-R [f]x dt, I, 0, -R dt], [0, 0, I, 0], [0, 0, 0, I]]
+
+    applied block by block (a dense 12x12 product per sample cost 10x the rest of the filter).
+    ``S`` (6, 3, 3) and ``W`` (2, 12, 12) are scratch: the loop allocates nothing."""
+    dR, Jr, A, B, C, D = S[0], S[1], S[2], S[3], S[4], S[5]
+    x = (w[0] - b[0]) * dt
+    y = (w[1] - b[1]) * dt
+    z = (w[2] - b[2]) * dt
+    phi = np.array((x, y, z))
     _exp_jr_into(phi, dR, Jr)
-    fm = f - ba
-    # The specific force at mid-step in the world frame (half the rotation applied).
-    half = np.empty(3)
+    fx, fy, fz = f[0] - ba[0], f[1] - ba[1], f[2] - ba[2]
+    # The specific force at mid-step in the world frame: R exp(phi / 2) f ~ R (f + phi x f / 2).
+    mx = fx + 0.5 * (y * fz - z * fy)
+    my = fy + 0.5 * (z * fx - x * fz)
+    mz = fz + 0.5 * (x * fy - y * fx)
     for i in range(3):
-        half[i] = 0.5 * phi[i]
-    Rm = R @ _exp(half)
-    aw = Rm @ fm
-    Rf = R @ _skew(fm)  # for the velocity error's dependence on the attitude error
-    for i in range(3):
-        v[i] += (aw[i] - (GRAVITY if i == 2 else 0.0)) * dt
-    Rn = R @ dR
-    # F = [[dR^T, 0, -Jr dt, 0], [-R [f]x dt, I, 0, -R dt], [0, 0, I, 0], [0, 0, 0, I]]
-    F = np.eye(NX)
+        v[i] += (R[i, 0] * mx + R[i, 1] * my + R[i, 2] * mz - (GRAVITY if i == 2 else 0.0)) * dt
     for r in range(3):
+        # R [f]x: column c of [f]x is f x e_c.
+        C[r, 0] = -(R[r, 1] * fz - R[r, 2] * fy) * dt
+        C[r, 1] = -(R[r, 2] * fx - R[r, 0] * fz) * dt
+        C[r, 2] = -(R[r, 0] * fy - R[r, 1] * fx) * dt
         for c in range(3):
-            F[r, c] = dR[c, r]
-            F[r, 6 + c] = -Jr[r, c] * dt
-            F[3 + r, c] = -Rf[r, c] * dt
-            F[3 + r, 9 + c] = -Rm[r, c] * dt
-    FP = F @ P
-    Pn = FP @ F.T
+            A[r, c] = dR[c, r]
+            B[r, c] = -Jr[r, c] * dt
+            D[r, c] = -R[r, c] * dt
+    FP, Pn = W[0], W[1]
+    _rows_F(A, B, C, D, P, FP)
+    _rows_F(A, B, C, D, FP.T, Pn)  # (F (F P)^T) = F P^T F^T = F P F^T (P symmetric)
+    if track_phi:
+        _rows_F(A, B, C, D, Phi, FP)
+        Phi[:, :] = FP
+    # New attitude.
+    for r in range(3):
+        r0 = R[r, 0] * dR[0, 0] + R[r, 1] * dR[1, 0] + R[r, 2] * dR[2, 0]
+        r1 = R[r, 0] * dR[0, 1] + R[r, 1] * dR[1, 1] + R[r, 2] * dR[2, 1]
+        r2 = R[r, 0] * dR[0, 2] + R[r, 1] * dR[1, 2] + R[r, 2] * dR[2, 2]
+        R[r, 0], R[r, 1], R[r, 2] = r0, r1, r2
     # Heading noise about the world vertical (u = R^T e_z in body axes): the velocity bound's
     # heading information holds only as far as the true velocity is near zero.
     for r in range(3):
         for c in range(3):
-            Pn[r, c] += q_head * dt * Rn[2, r] * Rn[2, c]
+            Pn[r, c] += q_head * dt * R[2, r] * R[2, c]
     for i in range(3):
         Pn[i, i] += q_ang * dt
         Pn[3 + i, 3 + i] += q_vel * dt
         Pn[6 + i, 6 + i] += q_bias * dt
         Pn[9 + i, 9 + i] += q_abias * dt
     for r in range(NX):
-        for c in range(NX):
-            P[r, c] = 0.5 * (Pn[r, c] + Pn[c, r])
-    if track_phi:
-        Phi[:, :] = F @ Phi
-    for r in range(3):
-        for c in range(3):
-            R[r, c] = Rn[r, c]
+        for c in range(r, NX):
+            val = 0.5 * (Pn[r, c] + Pn[c, r])
+            P[r, c] = val
+            P[c, r] = val
 
 
 @numba.njit(cache=True)
-def _update(R, v, b, ba, P, y, H, Rm, consider):
+def _update(R, v, b, ba, P, y, H, Rm, consider, no_heading):
     """Kalman update for a 3-row measurement linear in the error state; the error is folded into the
     nominal state (reset). Joseph form for the covariance (the zero-velocity updates are sharp)."""
     PHt = P @ H.T
     S = H @ PHt + Rm
     K = PHt @ np.linalg.inv(S)
+    if no_heading:
+        # No heading from this measurement: the gain's part about the world vertical (u = R^T e_z,
+        # body axes) is removed for the attitude and the gyro bias; Joseph's form keeps P right.
+        u = R[2, :]
+        for c in range(K.shape[1]):
+            pa = u[0] * K[0, c] + u[1] * K[1, c] + u[2] * K[2, c]
+            pb = u[0] * K[6, c] + u[1] * K[7, c] + u[2] * K[8, c]
+            for i in range(3):
+                K[i, c] -= pa * u[i]
+                K[6 + i, c] -= pb * u[i]
     if consider:
         # Schmidt-Kalman: the accelerometer bias is a "consider" state, never estimated (no gain),
         # while its uncertainty stays in the covariance (Joseph form holds for any gain), so the tilt
@@ -200,7 +243,7 @@ def _update(R, v, b, ba, P, y, H, Rm, consider):
 
 @numba.njit(cache=True)
 def _forward(t_ns, gyro, accel, R0, v0, b0, P0, q_ang, q_vel, q_bias, motion_q, rest, every, vel_var, zupt_var,
-             q_white, adapt_on, adapt_time, adapt_cap, q_abias, consider, vel_sigma2, spectral, lp_time, q_head):
+             q_white, adapt_on, adapt_time, adapt_cap, q_abias, consider, vel_sigma2, spectral, lp_time, q_head, no_heading):
     n = t_ns.shape[0]
     Rs = np.zeros((n, 3, 3))
     bs = np.zeros((n, 3))
@@ -224,7 +267,8 @@ def _forward(t_ns, gyro, accel, R0, v0, b0, P0, q_ang, q_vel, q_bias, motion_q, 
     P = P0.copy()
     ba = np.zeros(3)  # accelerometer bias
     Phi = np.eye(NX)
-    S = np.zeros((2, 3, 3))
+    S = np.zeros((6, 3, 3))
+    W = np.zeros((2, NX, NX))
     H = np.zeros((3, NX))
     Hb = np.zeros((3, NX))
     for i in range(3):
@@ -259,7 +303,7 @@ def _forward(t_ns, gyro, accel, R0, v0, b0, P0, q_ang, q_vel, q_bias, motion_q, 
         wz = gyro[k + 1, 2] - b[2]
         q_a = q_ang + motion_q * (wx * wx + wy * wy + wz * wz)
         if dt > 0:
-            _propagate(R, v, b, ba, P, gyro[k + 1], accel[k + 1], dt, q_a, q_vel, q_bias, q_abias, q_head, Phi, True, S)
+            _propagate(R, v, b, ba, P, gyro[k + 1], accel[k + 1], dt, q_a, q_vel, q_bias, q_abias, q_head, Phi, True, S, W)
         gyr_sum += gyro[k + 1]
         rest_n += rest[k + 1]
         acc_n += 1
@@ -275,8 +319,8 @@ def _forward(t_ns, gyro, accel, R0, v0, b0, P0, q_ang, q_vel, q_bias, motion_q, 
             dtw = (t_ns[k + 1] - t_ns[k + 1 - acc_n]) * 1e-9
             if rest_n == acc_n:
                 # At rest: the velocity is zero and the mean gyro reading is the bias (N^2 / T).
-                _update(R, v, b, ba, P, -v, H, np.eye(3) * zupt_var, consider)
-                _update(R, v, b, ba, P, gyr_sum / acc_n - b, Hb, np.eye(3) * (q_white / max(dtw, 1e-6)), consider)
+                _update(R, v, b, ba, P, -v, H, np.eye(3) * zupt_var, consider, no_heading)
+                _update(R, v, b, ba, P, gyr_sum / acc_n - b, Hb, np.eye(3) * (q_white / max(dtw, 1e-6)), consider, False)
                 n_zupt += 1
             else:
                 base = vel_var / max(dtw, 1e-6)
@@ -302,7 +346,7 @@ def _forward(t_ns, gyro, accel, R0, v0, b0, P0, q_ang, q_vel, q_bias, motion_q, 
                         scale = min(max(1.0, ema / vel_sigma2), adapt_cap)
                 scale_sum += scale
                 scale_max = max(scale_max, scale)
-                _update(R, v, b, ba, P, -v, H, np.eye(3) * (base * scale), consider)
+                _update(R, v, b, ba, P, -v, H, np.eye(3) * (base * scale), consider, no_heading)
                 n_vel += 1
             ep_R[m] = R
             ep_v[m] = v
@@ -380,12 +424,14 @@ def _smoothed_samples(Rs_fwd, ep_idx, ep_R, pr_R, sR, sb, sP):
 
 def run_ahrs(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.ndarray, b0: np.ndarray,
              P0_att_bias: np.ndarray, noise: GyroNoise, rest: np.ndarray, config: AhrsConfig = AhrsConfig(),
-             accel_noise_density: float | None = None, v0_sigma: float = 0.05, smooth: bool = True) -> AhrsResult:
+             accel_noise_density: float | None = None, v0_sigma: float = 0.05, smooth: bool = True,
+             still_start: bool = True) -> AhrsResult:
     """The velocity-aided AHRS over a record, forward and (``smooth``) RTS-smoothed.
 
     ``P0_att_bias``: the initial 6x6 covariance of (dtheta, db) (as for the flow filter); the velocity
     starts at zero with ``v0_sigma`` (0.05 m/s at a motionless start; larger for a start in motion).
-    ``rest``: per-sample motionless mask (zero-velocity and zero-rate updates)."""
+    ``rest``: per-sample motionless mask (zero-velocity and zero-rate updates); ``still_start``: the
+    record begins motionless (the gyro bias was measured there; AhrsConfig.velocity_heading)."""
     t_ns = np.ascontiguousarray(t_ns, dtype=np.int64)
     dt = float(np.median(np.diff(t_ns))) * 1e-9
     every = max(int(round(config.update_interval_s / max(dt, 1e-6))), 1)
@@ -396,6 +442,7 @@ def run_ahrs(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.ndarr
     P0[6:9, 6:9] = P0_att_bias[3:6, 3:6]
     P0[3:6, 3:6] = np.eye(3) * v0_sigma**2
     P0[9:12, 9:12] = np.eye(3) * config.accel_bias_sigma**2
+    heading = config.velocity_heading == "on" or (config.velocity_heading == "auto" and not still_start)
     na = accel_noise_density if accel_noise_density else config.accel_noise_density
     q_vel = na**2 + config.accel_error**2
     vel_var = config.velocity_sigma**2 * 2.0 * config.velocity_corr_s  # [m^2/s^2 * s]
@@ -406,7 +453,7 @@ def run_ahrs(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.ndarr
                    float(noise.white**2), bool(config.adaptive), float(config.adapt_time_s), float(config.adapt_cap),
                    float(config.accel_bias_walk**2), bool(config.accel_bias_consider), float(config.velocity_sigma**2),
                    bool(config.adapt_spectral), float(config.adapt_lowpass_s),
-                   float(config.heading_noise**2))
+                   float(config.heading_noise**2) if heading else 0.0, not heading)
     (Rs, bs, Ps, ep_idx, ep_R, ep_v, ep_b, ep_ba, ep_P, pr_R, pr_v, pr_b, pr_ba, pr_P, ep_Phi,
      s_mean, s_max, n_zupt, n_vel) = out
     fwd = FilterOutput(Rs, bs, Ps, 0, 0, int(n_vel), int(n_zupt), float(s_mean), 1.0, float(s_max), 1.0)

@@ -232,7 +232,7 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
         tilt_sd = np.radians(1.0 if init.static_s > 0 else NO_STILL_TILT_DEG)
         P0_ahrs = initial_covariance(init.R0, tilt_sd, np.radians(1.0), np.sqrt(P0[3, 3]))
         ar = run_ahrs(t_ns, gyro, accel, init.R0, init.bias, P0_ahrs, noise, still, ahrs_config,
-                      accel_noise_density=accel_noise_density, v0_sigma=v0_sd)
+                      accel_noise_density=accel_noise_density, v0_sigma=v0_sd, still_start=init.static_s > 0)
         out["ahrs"] = _entry(ar.forward)
         out["ahrs_smoothed"] = _entry(ar.smoothed)
         info["ahrs"] = {"zero_velocity_updates": ar.zupt_updates, "velocity_updates": ar.velocity_updates,

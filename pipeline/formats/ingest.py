@@ -315,6 +315,11 @@ def _ingest_into(scanner, log: Path, tmp: Path, imu_topic, camera_topic, truth_t
         found = ", ".join(f"{c.topic} ({c.msgtype})" for c in scanner.connections.values()) or "no topics at all"
         if not scanner.connections and rep.truncated:
             raise LogFormatError(f"{log}: truncated before any message could be read")
+        imus = [c.topic for c in scanner.connections.values() if c.msgtype == m.IMU]
+        if imus:
+            where = "; ".join(rep.warnings[:2]) or "the messages are missing"
+            raise LogFormatError(f"{log}: the IMU topic {imus[0]} is in the log but none of its messages could be "
+                                 f"read ({where})")
         raise LogFormatError(f"{log}: the log has no sensor_msgs/Imu topic; found: {found}")
     clocks = _decide_clocks(imu, frames, truth)
     if camera_clock is not None:

@@ -26,6 +26,9 @@ from pipeline.formats.records import Connection, RawBatch, ReadReport, decompres
 MAGIC = b"\x89MCAP0\r\n"
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
 OP_STATISTICS, OP_DATA_END = 0x0B, 0x0F
+KNOWN_OPS = frozenset(range(0x01, 0x11))  # Header .. DataEnd (MCAP spec: opcodes 0x01-0x10)
+COMPRESSIONS = ("", "zstd", "lz4")
+RESYNC_BLOCK = 8 << 20  # bytes searched at a time for the next chunk after a damaged region
 
 
 @numba.njit(cache=True)
@@ -142,6 +145,85 @@ class McapScanner:
             lt |= buf[s + 6 + b].astype(np.int64) << (8 * b)
         return RawBatch(conn, lt, s + 22, ln - 22, buf), end
 
+    def _summary_definitions(self, f) -> None:
+        """Schemas and channels from the summary section (copies of those in the data section), so
+        that a damaged first chunk does not take the definitions with it. Needs an intact footer."""
+        size = self.report.size_bytes
+        if size < 8 + 37 + 8:
+            return
+        f.seek(size - 37)
+        tail = f.read(37)
+        if tail[29:] != MAGIC or tail[0] != OP_FOOTER:
+            return
+        summary_start = struct.unpack_from("<Q", tail, 9)[0]
+        if not 8 < summary_start < size - 37:
+            return
+        f.seek(summary_start)
+        buf = np.frombuffer(f.read(size - 37 - summary_start), dtype=np.uint8)
+        ops, starts, lens, _ = _walk_records(buf, buf.shape[0])
+        mv = memoryview(buf)
+        for op, s, ln in zip(ops.tolist(), starts.tolist(), lens.tolist()):
+            try:
+                if op == OP_SCHEMA:
+                    self._on_schema(mv[s: s + ln])
+                elif op == OP_CHANNEL:
+                    self._on_channel(mv[s: s + ln])
+            except (struct.error, UnicodeDecodeError):
+                continue
+
+    def _chunk_at(self, f, at: int) -> tuple[int, bytes] | None:
+        """(length, content) when a valid chunk record starts at byte ``at``: a plausible header, a
+        known compression, and records that decompress to the declared size and CRC."""
+        size = self.report.size_bytes
+        f.seek(at)
+        head = f.read(9 + 28 + 4 + 16)
+        if len(head) < 9 + 32 or head[0] != OP_CHUNK:
+            return None
+        ln = struct.unpack_from("<Q", head, 1)[0]
+        start, end, usize, crc = struct.unpack_from("<QQQI", head, 9)
+        clen = struct.unpack_from("<I", head, 9 + 28)[0]
+        if ln < 40 or at + 9 + ln > size or end < start or clen > 16 or usize > (1 << 34):
+            return None
+        try:
+            comp = head[9 + 32: 9 + 32 + clen].decode("ascii")
+        except UnicodeDecodeError:
+            return None
+        if comp not in COMPRESSIONS:
+            return None
+        f.seek(at + 9)
+        content = f.read(ln)
+        mv = memoryview(content)
+        o = 28 + 4 + clen
+        rlen = struct.unpack_from("<Q", mv, o)[0]
+        if o + 8 + rlen != ln:
+            return None
+        try:
+            raw = decompress_chunk(comp, bytes(mv[o + 8:]), False, "MCAP")
+        except Exception:
+            return None
+        if len(raw) != usize or (crc and zlib.crc32(raw) != crc):
+            return None
+        if not crc:  # no CRC written: the records must tile the decompressed bytes exactly
+            buf = np.frombuffer(raw, dtype=np.uint8)
+            if _walk_records(buf, buf.shape[0])[3] != buf.shape[0]:
+                return None
+        return ln, content
+
+    def _resync(self, f, pos: int) -> int | None:
+        """The start of the next valid chunk after byte ``pos`` (a damaged region), or None."""
+        size = self.report.size_bytes
+        at = pos + 1
+        while at < size - 9:
+            f.seek(at)
+            block = f.read(RESYNC_BLOCK + 64)
+            i = block.find(bytes([OP_CHUNK]))
+            while i >= 0:
+                if self._chunk_at(f, at + i) is not None:
+                    return at + i
+                i = block.find(bytes([OP_CHUNK]), i + 1)
+            at += RESYNC_BLOCK
+        return None
+
     def batches(self) -> Iterator[RawBatch]:
         """Yield message batches in file order; fills ``self.report`` as it goes."""
         rep = self.report
@@ -149,6 +231,8 @@ class McapScanner:
         with open(self.path, "rb") as f:
             if f.read(8) != MAGIC:
                 raise LogFormatError(f"{self.path}: not an MCAP file (bad magic)")
+            self._summary_definitions(f)
+            f.seek(8)
             pos = 8
             pending = bytearray()  # consecutive top-level records of an unchunked file
             in_data = True
@@ -163,7 +247,18 @@ class McapScanner:
                     saw_footer = True
                     rep.complete_bytes = rep.size_bytes
                     break
-                if pos + 9 + ln > rep.size_bytes:
+                if op not in KNOWN_OPS or pos + 9 + ln > rep.size_bytes:
+                    # A damaged region (an unknown opcode, a length past the end) or the end of a cut
+                    # file: read on from the next chunk that checks out, if there is one.
+                    nxt = self._resync(f, pos) if in_data else None
+                    if nxt is not None:
+                        rep.corrupt_chunks += 1
+                        rep.warn(f"damaged data from byte {pos} to {nxt} ({nxt - pos} bytes) skipped: read on "
+                                 "from the next chunk whose CRC checks")
+                        f.seek(nxt)
+                        pos = nxt
+                        continue
+                    f.seek(pos + 9)
                     if op == OP_CHUNK and in_data:
                         batch = self._partial_chunk(f.read())
                         if batch is not None:
@@ -173,7 +268,7 @@ class McapScanner:
                     content = f.read(ln)
                     if pending:
                         yield from self._flush_pending(pending)
-                    batch = self._chunk(content)
+                    batch = self._chunk(content, pos)
                     if batch is not None:
                         yield batch
                 elif op in (OP_MESSAGE, OP_SCHEMA, OP_CHANNEL):
@@ -214,26 +309,34 @@ class McapScanner:
         if batch is not None:
             yield batch
 
-    def _chunk(self, content: bytes) -> RawBatch | None:
+    def _chunk(self, content: bytes, pos: int = 0) -> RawBatch | None:
         mv = memoryview(content)
-        start, end, usize, crc = struct.unpack_from("<QQQI", mv, 0)
-        comp, o = _string(mv, 28)
-        rlen = struct.unpack_from("<Q", mv, o)[0]
+        try:
+            start, end, usize, crc = struct.unpack_from("<QQQI", mv, 0)
+            comp, o = _string(mv, 28)
+            rlen = struct.unpack_from("<Q", mv, o)[0]
+        except struct.error:
+            start = end = 0
+            comp, rlen, o = "?", 0, 0
         data = bytes(mv[o + 8: o + 8 + rlen])
         try:
+            if comp not in COMPRESSIONS:
+                raise ValueError(f"unknown compression {comp[:16]!r}")
             raw = decompress_chunk(comp, data, False, "MCAP")
             if crc and zlib.crc32(raw) != crc:
                 raise ValueError("CRC mismatch")
             if len(raw) != usize:
                 raise ValueError(f"size {len(raw)} != {usize}")
+            buf = np.frombuffer(raw, dtype=np.uint8)
+            if _walk_records(buf, buf.shape[0])[3] != buf.shape[0]:
+                raise ValueError("its records do not parse")  # dropped whole: nothing is invented
         except LogFormatError:
             raise
         except Exception as exc:
             self.report.corrupt_chunks += 1
-            self.report.warn(f"skipped a corrupt chunk ({comp or 'uncompressed'}, {exc}) covering "
+            self.report.warn(f"skipped a corrupt chunk at byte {pos} ({comp or 'uncompressed'}, {exc}) covering "
                              f"{(end - start) * 1e-9:.3f} s of messages")
             return None
-        buf = np.frombuffer(raw, dtype=np.uint8)
         batch, _ = self._batch_from_buffer(buf, buf.shape[0])
         return batch
 

@@ -25,6 +25,21 @@ from pipeline.formats.records import Connection, RawBatch, ReadReport, decompres
 
 MAGIC = b"#ROSBAG V2.0\n"
 OP_MSG_DATA, OP_BAG_HEADER, OP_INDEX_DATA, OP_CHUNK, OP_CHUNK_INFO, OP_CONNECTION = 0x02, 0x03, 0x04, 0x05, 0x06, 0x07
+KNOWN_OPS = frozenset((OP_MSG_DATA, OP_BAG_HEADER, OP_INDEX_DATA, OP_CHUNK, OP_CHUNK_INFO, OP_CONNECTION))
+MAX_HEADER = 1 << 16  # a record header is a few fields: anything longer is damage
+COMPRESSIONS = (b"none", b"bz2", b"lz4")
+RESYNC_BLOCK = 8 << 20
+TAIL_SCAN = 4 << 20  # bytes at the end searched for the index's connection records when the header is lost
+
+
+def _field_hits(block: bytes, op: int) -> list[int]:
+    """Offsets in ``block`` of an ``op=<op>`` header field (its u32 length 4 included)."""
+    needle = b"\x04\x00\x00\x00op=" + bytes([op])
+    hits, i = [], block.find(needle)
+    while i >= 0:
+        hits.append(i)
+        i = block.find(needle, i + 1)
+    return hits
 
 
 def parse_header(b: bytes | memoryview) -> dict[str, bytes]:
@@ -118,11 +133,112 @@ class Rosbag1Scanner:
             return None
         return RawBatch(conns[msg], times[msg], ds[msg], dl[msg], buf)
 
+    def _record_at(self, f, s: int, want_op: int | None = None):
+        """(header fields, data length, end) of a plausible record starting at byte ``s``, or None."""
+        size = self.report.size_bytes
+        f.seek(s)
+        raw_hl = f.read(4)
+        if len(raw_hl) < 4:
+            return None
+        hl = struct.unpack("<I", raw_hl)[0]
+        if hl < 4 or hl > MAX_HEADER or s + 8 + hl > size:
+            return None
+        hb = f.read(hl)
+        dl = struct.unpack("<I", f.read(4))[0]
+        if s + 8 + hl + dl > size:
+            return None
+        # The header must be whole fields, and name its op.
+        o = 0
+        while o + 4 <= hl:
+            o += 4 + struct.unpack_from("<I", hb, o)[0]
+        if o != hl:
+            return None
+        header = parse_header(hb)
+        op = header.get("op", b"\x00")[:1]
+        if not op or op[0] not in KNOWN_OPS or (want_op is not None and op[0] != want_op):
+            return None
+        return header, dl, s + 8 + hl + dl
+
+    def _chunk_ok(self, f, s: int) -> bool:
+        """A chunk record at ``s`` whose data decompresses to its declared size and parses whole."""
+        rec = self._record_at(f, s, OP_CHUNK)
+        if rec is None:
+            return False
+        header, dl, end = rec
+        comp = header.get("compression", b"none")
+        if comp not in COMPRESSIONS or "size" not in header:
+            return False
+        f.seek(end - dl)
+        try:
+            raw = decompress_chunk(comp.decode(), f.read(dl), False, "ROS 1")
+        except Exception:
+            return False
+        buf = np.frombuffer(raw, dtype=np.uint8)
+        return len(raw) == struct.unpack("<I", header["size"])[0] and _walk_chunk(buf, buf.shape[0])[7] == len(raw)
+
+    def _resync(self, f, pos: int) -> int | None:
+        """The start of the next chunk record after ``pos`` that decompresses and parses, or None. ROS 1
+        has no checksum: an ``op=\x05`` field with a header around it whose fields and lengths are
+        sane, and a chunk that decodes, is the resynchronisation point."""
+        size = self.report.size_bytes
+        at = pos + 1
+        while at < size - 8:
+            f.seek(at)
+            block = f.read(RESYNC_BLOCK + 512)
+            for h in _field_hits(block, OP_CHUNK):
+                # The op field sits among the header's first few fields: try the starts before it.
+                for back in range(4, 200):
+                    s = at + h - back
+                    if s > pos and self._chunk_ok(f, s):
+                        return s
+            at += RESYNC_BLOCK
+        return None
+
+    def _index_definitions(self, f, index_pos: int) -> None:
+        """Connection records from the index section at the end (copies of the chunks' own), so that a
+        damaged chunk does not take the definitions with it. Where the bag header (and its index_pos)
+        is lost too, the last TAIL_SCAN bytes are searched for them."""
+        size = self.report.size_bytes
+        starts: list[int] = []
+        if len(MAGIC) < index_pos < size:
+            s = index_pos
+            while True:
+                rec = self._record_at(f, s)
+                if rec is None:
+                    break
+                starts.append(s)
+                s = rec[2]
+        else:
+            base = max(len(MAGIC), size - TAIL_SCAN)
+            f.seek(base)
+            block = f.read(size - base)
+            for h in _field_hits(block, OP_CONNECTION):
+                for back in range(4, 200):
+                    if self._record_at(f, base + h - back, OP_CONNECTION) is not None:
+                        starts.append(base + h - back)
+                        break
+        for s in starts:
+            rec = self._record_at(f, s)
+            if rec is not None and rec[0].get("op", b"")[:1] == bytes([OP_CONNECTION]) and "conn" in rec[0]:
+                f.seek(rec[2] - rec[1])
+                try:
+                    self._on_connection(rec[0], f.read(rec[1]))
+                except (struct.error, KeyError, UnicodeDecodeError):
+                    continue
+
+    def _bag_index_pos(self, f) -> int:
+        rec = self._record_at(f, len(MAGIC), OP_BAG_HEADER)
+        if rec is None:
+            return 0
+        return struct.unpack("<Q", rec[0].get("index_pos", b"\0" * 8).ljust(8, b"\0")[:8])[0]
+
     def batches(self) -> Iterator[RawBatch]:
         rep = self.report
         with open(self.path, "rb") as f:
             if f.read(len(MAGIC)) != MAGIC:
                 raise LogFormatError(f"{self.path}: not a ROS 1 bag (bad version line)")
+            self._index_definitions(f, self._bag_index_pos(f))
+            f.seek(len(MAGIC))
             pos = len(MAGIC)
             index_pos = 0
             saw_index = False
@@ -132,12 +248,28 @@ class Rosbag1Scanner:
                     rep.truncated = len(raw_hl) > 0 or not saw_index  # an intact bag ends with its index
                     break
                 hl = struct.unpack("<I", raw_hl)[0]
-                if pos + 8 + hl > rep.size_bytes:
-                    rep.truncated = True
-                    break
-                header = parse_header(f.read(hl))
-                dl = struct.unpack("<I", f.read(4))[0]
-                op = header.get("op", b"\x00")[0]
+                rec = self._record_at(f, pos)
+                if rec is None:
+                    # A damaged region, or the end of a cut file: read on from the next chunk that
+                    # decodes, if there is one.
+                    nxt = self._resync(f, pos)
+                    if nxt is not None:
+                        rep.corrupt_chunks += 1
+                        rep.warn(f"damaged data from byte {pos} to {nxt} ({nxt - pos} bytes) skipped: read on "
+                                 "from the next chunk that decodes")
+                        f.seek(nxt)
+                        pos = nxt
+                        continue
+                    f.seek(pos + 4)
+                    if pos + 8 + hl > rep.size_bytes:
+                        rep.truncated = True
+                        break
+                    header = parse_header(f.read(hl))
+                    dl = struct.unpack("<I", f.read(4))[0]
+                else:
+                    header, dl = rec[0], rec[1]
+                    f.seek(pos + 8 + hl)
+                op = header.get("op", b"\x00")[0] if header.get("op") else 0
                 end = pos + 8 + hl + dl
                 if end > rep.size_bytes:
                     rep.truncated = True
@@ -163,6 +295,9 @@ class Rosbag1Scanner:
                         raw = decompress_chunk(comp, data, False, "ROS 1")
                         if len(raw) != size:
                             raise ValueError(f"size {len(raw)} != {size}")
+                        rbuf = np.frombuffer(raw, dtype=np.uint8)
+                        if _walk_chunk(rbuf, rbuf.shape[0])[7] != len(raw):
+                            raise ValueError("its records do not parse")  # dropped whole: nothing invented
                     except LogFormatError:
                         raise
                     except Exception as exc:

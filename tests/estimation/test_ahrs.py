@@ -116,7 +116,7 @@ def test_a_start_in_motion_with_the_tilt_guessed_wrong_converges():
     t, gyro, accel, R_true, still = motion(90.0, seed=5, still_s=0.0)
     R0 = R_true[0] @ Rotation.from_euler("x", 8.0, degrees=True).as_matrix()  # 8 deg off, as an accelerated first second gives
     res = run_ahrs(t, gyro, accel, R0, np.zeros(3), p0(10.0, bias=np.radians(2.0)), NOISE, np.zeros(t.size, bool),
-                   accel_noise_density=N_ACC, v0_sigma=1.0)
+                   accel_noise_density=N_ACC, v0_sigma=1.0, still_start=False)
     err = tilt_deg(res.forward.R, R_true)
     after = t >= t[0] + 10_000_000_000
     print(f"forward tilt at 10 s {err[after][0]:.2f} deg, max after {err[after].max():.2f}")
