@@ -42,8 +42,19 @@ def main() -> None:
     noise = GyroNoise(2e-4, 3e-6, 5e-5, 100.0)
     run_filter(T[:2000], G[:2000], A[:2000], np.eye(3), np.zeros(3), P0, noise, FilterConfig(), flow)  # compile
     print(f"{T.size} IMU samples")
+    from pipeline.estimation.ahrs import run_ahrs
+
+    rest = np.zeros(T.size, bool)
+    run_ahrs(T[:2000], G[:2000], A[:2000], np.eye(3), np.zeros(3), P0, noise, rest[:2000])  # compile
+    for label, smooth in (("ahrs (velocity-aided, forward)", False), ("ahrs + ahrs_smoothed (RTS)", True)):
+        best = 0.0
+        for _ in range(3):
+            t0 = time.perf_counter()
+            run_ahrs(T, G, A, np.eye(3), np.zeros(3), P0, noise, rest, smooth=smooth)
+            best = max(best, T.size / (time.perf_counter() - t0))
+        print(f"  {label:30s} {best / 1e6:6.2f} M samples/s")
     for name, cfg in (("gyro only (propagation)", FilterConfig(use_accel=False, use_flow=False)),
-                      ("ahrs (gyro + accel)", FilterConfig(use_flow=False)), ("fused (gyro + accel + flow)", FilterConfig())):
+                      ("gated-gravity ESKF, no flow", FilterConfig(use_flow=False)), ("fused (gyro + accel + flow)", FilterConfig())):
         best = 0.0
         for _ in range(5):  # best of five: this VM's speed varies by tens of per cent
             t0 = time.perf_counter()
@@ -61,9 +72,9 @@ def main() -> None:
         combine_two_filters(fwd, bwd, cfg.accel_tilt_floor_rad)
         best = max(best, T.size / (time.perf_counter() - t0))
     print(f"  {'fused_smoothed (fwd+bwd+comb.)':30s} {best / 1e6:6.2f} M samples/s")
-    from pipeline.estimation.peers import run_imufusion, run_vqf
+    from pipeline.estimation.peers import run_imufusion, run_vqf, run_vqf_offline
 
-    for name, fn in (("vqf (peer)", run_vqf), ("imufusion (peer)", run_imufusion)):
+    for name, fn in (("vqf (peer)", run_vqf), ("vqf_offline (peer)", run_vqf_offline), ("imufusion (peer)", run_imufusion)):
         t0 = time.perf_counter()
         if fn(T, G, A, np.zeros(3), np.eye(3), 0) is None:
             print(f"  {name:30s} not installed")

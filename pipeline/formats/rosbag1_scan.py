@@ -221,8 +221,14 @@ class Rosbag1Scanner:
             rec = self._record_at(f, s)
             if rec is not None and rec[0].get("op", b"")[:1] == bytes([OP_CONNECTION]) and "conn" in rec[0]:
                 f.seek(rec[2] - rec[1])
+                data = f.read(rec[1])
+                info = parse_header(data)
+                # A connection record's data names a type and its md5sum: anything else is bytes that
+                # happened to look like a header (inside compressed chunk data).
+                if not info.get("type") or not info.get("md5sum") or len(rec[0]["conn"]) != 4:
+                    continue
                 try:
-                    self._on_connection(rec[0], f.read(rec[1]))
+                    self._on_connection(rec[0], data)
                 except (struct.error, KeyError, UnicodeDecodeError):
                     continue
 

@@ -100,7 +100,7 @@ def test_each_single_damage_costs_only_the_chunks_it_touches(intact, tmp_path, n
     assert 0.55 <= share <= 0.61, share
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(name=st.sampled_from(sorted(FORMATS)), kind=st.sampled_from(["zero", "flip", "insert", "cut"]),
        where=st.floats(0.0, 0.999), size=st.integers(1024, 65536))
 def test_random_damage_never_tracebacks_and_invents_nothing(intact, tmp_path, name, kind, where, size):

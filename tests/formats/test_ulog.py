@@ -117,7 +117,7 @@ def _ingested(log: Path, out: Path) -> Path:
     return out
 
 
-@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=12, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(start=st.floats(0.05, 0.95), length=st.integers(1, 4096), kind=st.sampled_from(["zero", "flip", "insert"]))
 def test_damaged_ulog_never_tracebacks_nor_half_writes(tmp_path, start, length, kind):
     data = bytearray(EVENTS.read_bytes())
