@@ -113,6 +113,30 @@ def _sample_time(d: dict) -> np.ndarray:
     return np.where(ts > 0, ts, t)
 
 
+def _samples(d: dict) -> tuple[np.ndarray, np.ndarray] | None:
+    """(t_us, xyz) of a raw sensor topic: one sample per message (``sensor_gyro``: x, y, z) or a FIFO
+    message of up to len(x[]) samples (``sensor_gyro_fifo``/``sensor_accel_fifo``: x[i] int16 times
+    ``scale``, ``dt`` microseconds apart, ``samples`` valid, the newest at ``timestamp_sample`` as
+    PX4's drivers stamp a FIFO read), unpacked in order."""
+    if "x" in d:
+        return _sample_time(d), _vec(d, ("x", "y", "z"))
+    k = 0
+    while f"x[{k}]" in d:
+        k += 1
+    if k == 0 or "samples" not in d or "dt" not in d:
+        return None
+    ts = _sample_time(d).astype(np.float64)
+    n = np.minimum(np.asarray(d["samples"], dtype=np.int64), k)
+    dt = np.asarray(d["dt"], dtype=np.float64)
+    scale = np.asarray(d.get("scale", np.ones(ts.size)), dtype=np.float64)
+    i = np.arange(k)[None, :]
+    valid = i < n[:, None]
+    t = np.rint(ts[:, None] - (n[:, None] - 1 - i) * dt[:, None]).astype(np.int64)
+    xyz = np.stack([np.stack([np.asarray(d[f"{a}[{j}]"], dtype=np.float64) for j in range(k)], axis=1)
+                    for a in "xyz"], axis=2) * scale[:, None, None]
+    return t[valid], xyz[valid]
+
+
 def _raw_pair(datasets: dict, gyro_topic: str, accel_topic: str, instance: int | None):
     """(t_us, gyro FRD, accel FRD, instance) from a raw gyro/accel topic pair, or None."""
     gyros = {d.multi_id: d for d in datasets.get(gyro_topic, [])}
@@ -124,19 +148,23 @@ def _raw_pair(datasets: dict, gyro_topic: str, accel_topic: str, instance: int |
         if instance not in common:
             return None
         inst = instance
-    else:  # the instance logged at the highest rate, the lowest id among equals
-        inst = max(common, key=lambda i: (_rate(_sample_time(gyros[i].data)), -i))
-    g, a = gyros[inst].data, accels[inst].data
-    if "x" not in g or "x" not in a:
-        return None  # fifo topics carry arrays of samples; handled as "x[0]".. only when flat
-    tg, ta = _sample_time(g), _sample_time(a)
+    else:  # the instance logged at the highest rate (FIFO samples counted), the lowest id among equals
+        def rate(i: int) -> float:
+            s = _samples(gyros[i].data)
+            return _rate(s[0]) if s is not None else 0.0
+
+        inst = max(common, key=lambda i: (rate(i), -i))
+    gs, as_ = _samples(gyros[inst].data), _samples(accels[inst].data)
+    if gs is None or as_ is None or gs[0].size == 0 or as_[0].size == 0:
+        return None
+    (tg, g_xyz), (ta, a_xyz) = gs, as_
     # The accelerometer at the gyro's sample times: the latest sample at or before each (never
     # interpolated or invented), kept only where it is at most two accelerometer periods old.
     idx = np.clip(np.searchsorted(ta, tg, side="right") - 1, 0, ta.size - 1)
     ok = tg >= ta[0]
     if ta.size > 1:
         ok &= np.abs(ta[idx] - tg) <= 2 * np.median(np.diff(ta))
-    return tg[ok], _vec(g, ("x", "y", "z"))[ok], _vec(a, ("x", "y", "z"))[idx[ok]], inst
+    return tg[ok], g_xyz[ok], a_xyz[idx[ok]], inst
 
 
 def _parse(path: Path, topics: list[str] | None):

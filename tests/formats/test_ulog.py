@@ -27,13 +27,14 @@ REAL = PX4 / "sample.ulg"
 SITL = PX4 / "sample_logging_tagged_and_default_params.ulg"
 EVENTS = PX4 / "sample_px4_events.ulg"
 
-pytestmark = pytest.mark.skipif(not PX4.is_dir(), reason="../shared/data/px4/ is not beside the clone")
+needs_px4 = pytest.mark.skipif(not PX4.is_dir(), reason="../shared/data/px4/ is not beside the clone")
 
 
 def cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([str(Path(sys.executable).with_name("flightfuse")), *args], capture_output=True, text=True)
 
 
+@needs_px4
 @pytest.mark.parametrize("log", [REAL, SITL, EVENTS], ids=lambda p: p.stem)
 def test_imu_equals_pyulogs_sensor_combined_in_flu_and_ns(log, tmp_path):
     meta = ingest(log, tmp_path / "f")
@@ -49,6 +50,7 @@ def test_imu_equals_pyulogs_sensor_combined_in_flu_and_ns(log, tmp_path):
     assert pq.read_table(tmp_path / "f" / "imu.parquet").schema.field("gyro_x").metadata[b"unit"] == b"rad/s"
 
 
+@needs_px4
 def test_frames_on_the_ground_and_pxs_estimate_agree_with_ours(tmp_path):
     """Before take-off the vehicle stands level-ish: FLU's z reads +g; PX4's attitude, converted from
     FRD -> NED to FLU -> ENU, has the same tilt as the accelerometer's."""
@@ -66,6 +68,7 @@ def test_frames_on_the_ground_and_pxs_estimate_agree_with_ours(tmp_path):
     assert angle.max() < 1.0, angle
 
 
+@needs_px4
 def test_sitl_ground_truth_and_px4_ekf2_as_a_peer(tmp_path):
     r = cli("ingest", str(SITL), "-o", str(tmp_path / "f"))
     assert r.returncode == 0, r.stderr
@@ -84,6 +87,7 @@ def test_sitl_ground_truth_and_px4_ekf2_as_a_peer(tmp_path):
     assert "not ground truth" in (tmp_path / "f" / "report.html").read_text()
 
 
+@needs_px4
 def test_an_imu_instance_is_taken_when_asked(tmp_path):
     meta = ingest(SITL, tmp_path / "f", imu_instance=1)
     assert meta["imu"]["source"]["topics"] == "sensor_gyro + sensor_accel" and meta["imu"]["source"]["instance"] == 1
@@ -97,6 +101,7 @@ def test_an_imu_instance_is_taken_when_asked(tmp_path):
         ingest(SITL, tmp_path / "g", imu_instance=7)
 
 
+@needs_px4
 def test_a_cut_log_gives_every_complete_message_before_the_cut(tmp_path):
     data = REAL.read_bytes()
     cut = tmp_path / "cut.ulg"
@@ -117,6 +122,7 @@ def _ingested(log: Path, out: Path) -> Path:
     return out
 
 
+@needs_px4
 @settings(max_examples=12, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(start=st.floats(0.05, 0.95), length=st.integers(1, 4096), kind=st.sampled_from(["zero", "flip", "insert"]))
 def test_damaged_ulog_never_tracebacks_nor_half_writes(tmp_path, start, length, kind):
@@ -139,6 +145,7 @@ def test_damaged_ulog_never_tracebacks_nor_half_writes(tmp_path, start, length, 
         assert not out.exists() or not any(out.iterdir())
 
 
+@needs_px4
 def test_inspect_lists_topics_with_instances():
     s = summarize(SITL)
     names = {t.topic for t in s.topics}
@@ -146,3 +153,19 @@ def test_inspect_lists_topics_with_instances():
     assert s.format == "ulog" and 10.0 < s.duration_s < 12.0
     c = read_ulog(SITL)
     assert c.truth is not None and c.px4_attitude is not None
+
+
+def test_fifo_messages_unpack_into_samples_in_order():
+    """sensor_gyro_fifo / sensor_accel_fifo: int16 arrays times scale, dt apart, the newest sample at
+    timestamp_sample, only the valid ones (none of the shared logs has them: a known answer here)."""
+    from pipeline.formats.ulog import _samples
+
+    d = {"timestamp": np.array([10000, 20000]), "timestamp_sample": np.array([9000, 19000]),
+         "dt": np.array([1000.0, 1000.0]), "scale": np.array([0.5, 0.5]), "samples": np.array([3, 2])}
+    for a, base in zip("xyz", (1, 10, 100)):
+        for j in range(4):
+            d[f"{a}[{j}]"] = np.array([base * (j + 1), base * (j + 5)])
+    t, v = _samples(d)
+    np.testing.assert_array_equal(t, [7000, 8000, 9000, 18000, 19000])
+    np.testing.assert_array_equal(v[:, 0], [0.5, 1.0, 1.5, 2.5, 3.0])
+    np.testing.assert_array_equal(v[:, 2], [50.0, 100.0, 150.0, 250.0, 300.0])
