@@ -252,9 +252,7 @@ class McapScanner:
                     # file: read on from the next chunk that checks out, if there is one.
                     nxt = self._resync(f, pos) if in_data else None
                     if nxt is not None:
-                        rep.corrupt_chunks += 1
-                        rep.warn(f"damaged data from byte {pos} to {nxt} ({nxt - pos} bytes) skipped: read on "
-                                 "from the next chunk whose CRC checks")
+                        rep.skipped_region(pos, nxt, "whose CRC checks")
                         f.seek(nxt)
                         pos = nxt
                         continue

@@ -85,6 +85,12 @@ class ReadReport:
     def warn(self, text: str) -> None:
         self.warnings.append(text)
 
+    def skipped_region(self, start: int, end: int, how: str) -> None:
+        """A damaged region the reader resynchronised past: counted, and said with its byte range."""
+        self.corrupt_chunks += 1
+        self.warn(f"damaged data from byte {start} to {end} ({end - start} bytes) skipped: read on from the next "
+                  f"chunk {how}")
+
     @property
     def lost_bytes(self) -> int:
         return max(self.size_bytes - self.complete_bytes, 0) if self.truncated else 0

@@ -260,9 +260,7 @@ class Rosbag1Scanner:
                     # decodes, if there is one.
                     nxt = self._resync(f, pos)
                     if nxt is not None:
-                        rep.corrupt_chunks += 1
-                        rep.warn(f"damaged data from byte {pos} to {nxt} ({nxt - pos} bytes) skipped: read on "
-                                 "from the next chunk that decodes")
+                        rep.skipped_region(pos, nxt, "that decodes")
                         f.seek(nxt)
                         pos = nxt
                         continue
