@@ -154,12 +154,13 @@ def _propagate(R, v, b, ba, P, w, f, dt, q_ang, q_vel, q_bias, q_abias, q_head, 
         F = [[dR^T, 0, -Jr dt, 0], [-R [f]x dt, I, 0, -R dt], [0, 0, I, 0], [0, 0, 0, I]]
 
     applied block by block (a dense 12x12 product per sample cost 10x the rest of the filter).
-    ``S`` (6, 3, 3) and ``W`` (2, 12, 12) are scratch: the loop allocates nothing."""
+    ``S`` (7, 3, 3) and ``W`` (2, 12, 12) are scratch: the loop allocates nothing."""
     dR, Jr, A, B, C, D = S[0], S[1], S[2], S[3], S[4], S[5]
     x = (w[0] - b[0]) * dt
     y = (w[1] - b[1]) * dt
     z = (w[2] - b[2]) * dt
-    phi = np.array((x, y, z))
+    phi = S[6, 0]  # scratch row: no allocation per sample
+    phi[0], phi[1], phi[2] = x, y, z
     _exp_jr_into(phi, dR, Jr)
     fx, fy, fz = f[0] - ba[0], f[1] - ba[1], f[2] - ba[2]
     # The specific force at mid-step in the world frame: R exp(phi / 2) f ~ R (f + phi x f / 2).
@@ -267,7 +268,7 @@ def _forward(t_ns, gyro, accel, R0, v0, b0, P0, q_ang, q_vel, q_bias, motion_q, 
     P = P0.copy()
     ba = np.zeros(3)  # accelerometer bias
     Phi = np.eye(NX)
-    S = np.zeros((6, 3, 3))
+    S = np.zeros((7, 3, 3))
     W = np.zeros((2, NX, NX))
     H = np.zeros((3, NX))
     Hb = np.zeros((3, NX))
@@ -403,6 +404,9 @@ def _smoothed_samples(Rs_fwd, ep_idx, ep_R, pr_R, sR, sb, sP):
     P_out = np.zeros((n, 6, 6))
     m = ep_idx.shape[0]
     R_out[0] = sR[0]
+    dR = np.zeros((3, 3))
+    Jr = np.zeros((3, 3))
+    cw = np.zeros(3)
     for j in range(m - 1):
         i0 = ep_idx[j]
         i1 = ep_idx[j + 1]
@@ -415,8 +419,12 @@ def _smoothed_samples(Rs_fwd, ep_idx, ep_R, pr_R, sR, sb, sP):
             elif i == i0:
                 R_out[i] = sR[j]
             else:
-                cw = (1.0 - lam) * c0 + lam * c1
-                R_out[i] = _exp(cw) @ Rs_fwd[i]
+                for k in range(3):
+                    cw[k] = (1.0 - lam) * c0[k] + lam * c1[k]
+                _exp_jr_into(cw, dR, Jr)  # no allocation per sample
+                for r in range(3):
+                    for c in range(3):
+                        R_out[i, r, c] = dR[r, 0] * Rs_fwd[i, 0, c] + dR[r, 1] * Rs_fwd[i, 1, c] + dR[r, 2] * Rs_fwd[i, 2, c]
             b_out[i] = (1.0 - lam) * sb[j] + lam * sb[j + 1]
             _att_bias_block(sP[j] if lam < 0.5 else sP[j + 1], P_out[i])
     return R_out, b_out, P_out
