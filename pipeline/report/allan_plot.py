@@ -27,7 +27,9 @@ def plot_allan(table, noise: dict, path, title: str = "") -> None:
     import matplotlib.pyplot as plt
 
     df = table.to_pandas() if hasattr(table, "to_pandas") else table
-    fig, axes = plt.subplots(1, 2, figsize=(13, 5.2), constrained_layout=True)
+    # Fixed margins: the constrained layout cost 1 s a plot (a tight bbox of every log tick label).
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5.2))
+    fig.subplots_adjust(left=0.06, right=0.99, bottom=0.1, top=0.88 if title else 0.93, wspace=0.18)
     for ax, sensor in zip(axes, ("gyro", "accel")):
         sub = df[df["sensor"] == sensor]
         for axis, color in COLORS.items():
