@@ -84,6 +84,7 @@ def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None
         flow = flow_measurements(pq.read_table(flow_dir / "flow.parquet").to_pandas())
     truth = pq.read_table(flight / "truth.parquet").to_pandas() if (flight / "truth.parquet").exists() else None
     alignment = None
+    segs = static_segments(t, g, a, min_duration_s=2.0)  # the filters' still start and the rest check's
     if truth is not None:
         t_truth, q_truth = truth["t_ns"].to_numpy(), truth[["qw", "qx", "qy", "qz"]].to_numpy()
         # Motion capture tracks a marker body whose axes are set by hand: express the truth in the
@@ -95,7 +96,6 @@ def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None
         # At rest the accelerometer reads the vertical in the IMU's axes: an alignment that makes the
         # truth's vertical disagree with it more (by REST_CHECK_DEG) is a fit to something else
         # (g-sensitivity, marker flex in fast translation), not the marker axes; it is not applied.
-        segs = static_segments(t, g, a, min_duration_s=2.0)
         rest_raw = rest_tilt_residual(t, a, segs, t_truth, q_truth)
         rest_al = rest_tilt_residual(t, a, segs, t_truth, q_aligned)
         refuted = rest_raw is not None and rest_al is not None and rest_al > rest_raw + REST_CHECK_DEG
@@ -110,7 +110,7 @@ def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None
         if refuted:
             alignment["not_applied_because"] = "the accelerometer at rest disagrees with the aligned truth"
     q0 = q_truth[0] if truth is not None else None
-    est, init, info = estimate_all(t, g, a, noise, flow, q0, accel_noise_density=model.accel_white)
+    est, init, info = estimate_all(t, g, a, noise, flow, q0, accel_noise_density=model.accel_white, segs=segs)
     if (flight / PX4_ATTITUDE).exists():
         est["px4_ekf2"] = (px4_estimate(pq.read_table(flight / PX4_ATTITUDE).to_pandas(), t), np.full((t.size, 3), np.nan),
                            None, None)

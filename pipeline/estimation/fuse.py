@@ -167,25 +167,28 @@ class FilterSetup:
     init: Initial
     noise: GyroNoise  # with the warm-up term when the still start drifts
     P0: np.ndarray
+    tilt_sd: float  # the initial tilt and bias sigmas P0 was made of [rad, rad/s]
+    bias_sd: float
 
 
 def filter_setup(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, noise: GyroNoise,
-                 truth_q0: np.ndarray | None) -> FilterSetup:
-    """Motionless segments, still-start initialisation, warm-up check (its note in init.notes) and the
-    initial covariance (heading 1 deg from truth, else unknown)."""
-    segs = static_segments(t_ns, gyro, accel, min_duration_s=2.0)
+                 truth_q0: np.ndarray | None, segs: list | None = None) -> FilterSetup:
+    """Motionless segments (found here unless given), still-start initialisation, warm-up check (its
+    note in init.notes) and the initial covariance (heading 1 deg from truth, else unknown)."""
+    segs = static_segments(t_ns, gyro, accel, min_duration_s=2.0) if segs is None else segs
     init = initialise(t_ns, gyro, accel, truth_q0, segs)
     psd, note = warmup_bias_psd(init, noise)
     if note:
         init.notes.append(note)
         noise = dataclasses.replace(noise, warmup_psd=psd)
     # Without a motionless start the first second's accelerometer carries the motion's accelerations
-    # (tilt sigma 10 deg) and the gyro's turn-on bias is unknown (0.5 deg/s, a consumer part's spread).
+    # (tilt sigma 10 deg) and the gyro's turn-on bias is unknown (2 deg/s, a consumer part's spread).
     still_start = init.static_s > 0
     tilt_sd = np.radians(1.0 if still_start else NO_STILL_TILT_DEG)
     bias_sd = max(noise.bias_instability, 1e-4) if still_start else max(noise.bias_instability, NO_STILL_BIAS_RAD_S)
     yaw_sd = np.radians(1.0 if truth_q0 is not None else 180.0)
-    return FilterSetup(segs, motionless_mask(t_ns, segs), init, noise, initial_covariance(init.R0, tilt_sd, yaw_sd, bias_sd))
+    return FilterSetup(segs, motionless_mask(t_ns, segs), init, noise, initial_covariance(init.R0, tilt_sd, yaw_sd, bias_sd),
+                       tilt_sd, bias_sd)
 
 
 def initial_covariance(R0: np.ndarray, tilt_sd: float, yaw_sd: float, bias_sd: float) -> np.ndarray:
@@ -215,10 +218,11 @@ def _entry(res) -> tuple:
 
 def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q0=None,
                  peers: bool = True, ahrs_config: AhrsConfig | None = AhrsConfig(),
-                 accel_noise_density: float | None = None) -> tuple[dict, Initial, dict]:
+                 accel_noise_density: float | None = None, segs: list | None = None) -> tuple[dict, Initial, dict]:
     """All estimators over one record: {name: (q (n,4), bias (n,3), sigma_rpy (n,3) or None, P_att or None)};
-    with ``peers`` also VQF and imufusion where installed."""
-    su = filter_setup(t_ns, gyro, accel, noise, truth_q0)
+    with ``peers`` also VQF and imufusion where installed. ``segs``: the record's motionless segments
+    (static_segments, 2 s at least) when the caller has them already."""
+    su = filter_setup(t_ns, gyro, accel, noise, truth_q0, segs)
     init, noise, still, P0 = su.init, su.noise, su.still, su.P0
     out = {}
     q_imu = integrate_gyro(quat_from_matrix(init.R0), t_ns, gyro - init.bias)
@@ -229,8 +233,7 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
         # Without a magnetometer the heading is a gauge: it starts where it is said to start (from the
         # truth, or zero) with 1 deg. A 180-deg prior lets the linearised filter invent heading from
         # the velocity bound (30 deg of yaw walk at rest after a 5-s wiggle on a PX4 log).
-        tilt_sd = np.radians(1.0 if init.static_s > 0 else NO_STILL_TILT_DEG)
-        P0_ahrs = initial_covariance(init.R0, tilt_sd, np.radians(1.0), np.sqrt(P0[3, 3]))
+        P0_ahrs = initial_covariance(init.R0, su.tilt_sd, np.radians(1.0), su.bias_sd)
         ar = run_ahrs(t_ns, gyro, accel, init.R0, init.bias, P0_ahrs, noise, still, ahrs_config,
                       accel_noise_density=accel_noise_density, v0_sigma=v0_sd, still_start=init.static_s > 0)
         out["ahrs"] = _entry(ar.forward)
