@@ -243,27 +243,22 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                         "max_noise_scale": {"velocity": round(ar.velocity_noise_scale_max, 3)},
                         "noise_scale_cap": ahrs_config.adapt_cap}
         info["ahrs_smoothed"] = {"method": "Rauch-Tung-Striebel over the forward filter's update epochs"}
-    for name, cfg in (("fused", FilterConfig(use_flow=True)),):
-        if name == "fused" and flow is None:
-            continue
+    if flow is not None:
+        cfg = FilterConfig(use_flow=True)
         res = run_filter(t_ns, gyro, accel, init.R0, init.bias, P0, noise, cfg, flow, still)
-        out[name] = _entry(res)
-        info[name] = {"flow_used": res.flow_used, "flow_rejected": res.flow_rejected, "accel_used": res.accel_used,
-                      "zero_rate_used": res.zero_rate_used,
-                      "mean_noise_scale": {"accel": round(res.accel_noise_scale, 3)}}
-        if cfg.use_flow:
-            info[name]["mean_noise_scale"]["flow"] = round(res.flow_noise_scale, 3)
-        info[name]["max_noise_scale"] = {"accel": round(res.accel_noise_scale_max, 3)}
-        if cfg.use_flow:
-            info[name]["max_noise_scale"]["flow"] = round(res.flow_noise_scale_max, 3)
-        if cfg.use_flow:
-            sm = f"{name}_smoothed"
-            R_end, b_end, P_end, source = final_prior(t_ns, gyro, accel, res, noise, su.segs)
-            bwd = run_backward(t_ns, gyro, accel, R_end, b_end, P_end, noise, cfg, flow, still)
-            out[sm] = _entry(combine_two_filters(res, bwd, cfg.accel_tilt_floor_rad))
-            info[sm] = {"backward_prior": source, "flow_used_backward": bwd.flow_used,
-                                      "flow_rejected_backward": bwd.flow_rejected, "accel_used_backward": bwd.accel_used,
-                                      "zero_rate_used_backward": bwd.zero_rate_used}
+        out["fused"] = _entry(res)
+        info["fused"] = {"flow_used": res.flow_used, "flow_rejected": res.flow_rejected, "accel_used": res.accel_used,
+                         "zero_rate_used": res.zero_rate_used,
+                         "mean_noise_scale": {"accel": round(res.accel_noise_scale, 3),
+                                              "flow": round(res.flow_noise_scale, 3)},
+                         "max_noise_scale": {"accel": round(res.accel_noise_scale_max, 3),
+                                             "flow": round(res.flow_noise_scale_max, 3)}}
+        R_end, b_end, P_end, source = final_prior(t_ns, gyro, accel, res, noise, su.segs)
+        bwd = run_backward(t_ns, gyro, accel, R_end, b_end, P_end, noise, cfg, flow, still)
+        out["fused_smoothed"] = _entry(combine_two_filters(res, bwd, cfg.accel_tilt_floor_rad))
+        info["fused_smoothed"] = {"backward_prior": source, "flow_used_backward": bwd.flow_used,
+                                  "flow_rejected_backward": bwd.flow_rejected, "accel_used_backward": bwd.accel_used,
+                                  "zero_rate_used_backward": bwd.zero_rate_used}
     out["imu_only"] = out["imu_only"] + (None,)
     if peers:
         from pipeline.estimation.peers import run_imufusion, run_vqf, run_vqf_offline
