@@ -108,10 +108,6 @@ class AhrsResult:
     velocity_noise_scale_max: float
     zupt_updates: int
     velocity_updates: int
-    accel_bias: np.ndarray  # the forward filter's final accelerometer bias estimate [m/s^2]
-    epoch_t_ns: np.ndarray | None = None  # the update epochs
-    velocity_forward: np.ndarray | None = None  # (m, 3) world-frame velocity at the epochs [m/s]
-    velocity_smoothed: np.ndarray | None = None
 
 
 NX = 12  # error state: attitude, velocity, gyro bias, accelerometer bias
@@ -466,11 +462,9 @@ def run_ahrs(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.ndarr
      s_mean, s_max, n_zupt, n_vel) = out
     fwd = FilterOutput(Rs, bs, Ps, 0, 0, int(n_vel), int(n_zupt), float(s_mean), 1.0, float(s_max), 1.0)
     smoothed = None
-    sv = None
     if smooth:
-        sR, sv, sb, sba, sP = _rts(ep_R, ep_v, ep_b, ep_ba, ep_P, pr_R, pr_v, pr_b, pr_ba, pr_P, ep_Phi)
+        sR, _, sb, _, sP = _rts(ep_R, ep_v, ep_b, ep_ba, ep_P, pr_R, pr_v, pr_b, pr_ba, pr_P, ep_Phi)
         R_s, b_s, P_s = _smoothed_samples(Rs, ep_idx, ep_R, pr_R, sR, sb, sP)
         smoothed = FilterOutput(R_s, b_s, P_s, 0, 0, int(n_vel), int(n_zupt), float(s_mean), 1.0, float(s_max), 1.0)
-    return AhrsResult(fwd, smoothed, float(s_mean), float(s_max), int(n_zupt), int(n_vel), ep_ba[-1].copy(),
-                      t_ns[ep_idx], ep_v, sv)
+    return AhrsResult(fwd, smoothed, float(s_mean), float(s_max), int(n_zupt), int(n_vel))
 
