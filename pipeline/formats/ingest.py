@@ -444,7 +444,8 @@ def _ingest_ulog(log: Path, tmp: Path, imu_instance: int | None, warn) -> dict:
                     metadata={"topic": "vehicle_attitude", "frame": "FLU -> ENU (from FRD -> NED)",
                               "note": "PX4's own estimate (EKF2), not ground truth"})
         px4_meta = {"topic": "vehicle_attitude", **att_stats}
-    for w in c.warnings + _unit_sanity(vals):
+    warnings = c.warnings + _unit_sanity(vals)
+    for w in warnings:
         warn(w)
     meta = {
         "flightfuse_version": __version__,
@@ -464,7 +465,7 @@ def _ingest_ulog(log: Path, tmp: Path, imu_instance: int | None, warn) -> dict:
                                                                           "where logged) on one boot clock"}},
         "conversion": {"body": "FRD -> FLU: y and z negated", "earth": "NED -> ENU: x and y swapped, z negated",
                        "time": "microseconds since boot -> nanoseconds"},
-        "warnings": c.warnings + _unit_sanity(vals),
+        "warnings": warnings,
     }
     write_json(meta, tmp / "meta.json")
     return meta
