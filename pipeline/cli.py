@@ -66,6 +66,8 @@ def _parse_overrides(items: list[str]) -> dict[str, object]:
   flightfuse simulate static data/static.bag --duration 7200 --no-camera --imu-preset tactical
 
   flightfuse simulate flight data/flight_ros2 --format ros2-mcap --image raw --set gyro.white=3e-4
+
+  flightfuse simulate flight data/gimbal.mcap --dynamics independent --ground grass --altitude 25
 """)
 def simulate(
     kind: Annotated[Kind, typer.Argument(help="static: motionless level IMU (calibration log); flight: a multirotor survey.")],
@@ -90,6 +92,11 @@ def simulate(
     altitude: Annotated[float, typer.Option(help="Survey altitude \\[m].")] = 30.0,
     speed: Annotated[float, typer.Option(help="Survey speed \\[m/s].")] = 5.0,
     drop_rate: Annotated[float, typer.Option(help="Fraction of IMU samples missing from the log.")] = 0.0,
+    dynamics: Annotated[str, typer.Option(help="Flight dynamics: coupled (multirotor survey, attitude from the thrust), "
+                                               "independent (figure-eight, roll/pitch of their own), drag_wind "
+                                               "(survey with rotor drag and gusty wind).")] = "coupled",
+    ground: Annotated[str, typer.Option(help="Ground texture: natural, or grass (low-contrast lawn, paths, trees and "
+                                             "their shadows).")] = "natural",
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """Write a simulated log with known truth (and [i]LOG.truth.json[/i] beside it, e.g. flight.mcap.truth.json)."""
@@ -100,7 +107,8 @@ def simulate(
 
     is_flight = kind is Kind.flight
     cfg = SimConfig(
-        kind=kind.value, duration_s=duration, seed=seed, imu_rate_hz=imu_rate, imu_preset=imu_preset,
+        kind=kind.value, dynamics=dynamics, ground=ground, duration_s=duration, seed=seed, imu_rate_hz=imu_rate,
+        imu_preset=imu_preset,
         imu_overrides=_parse_overrides(set_), imu_drop_rate=drop_rate,
         camera=is_flight if camera is None else camera, fps=fps, image_format=image, width=width, height=height,
         focal_px=focal, distortion=SimConfig.distortion if distortion else (0.0,) * 5,

@@ -48,9 +48,11 @@ def process_flight(log: str | Path, out_dir: str | Path, noise: str | Path | Non
         except FlightfuseError as exc:
             warnings.append(f"flow: {exc}; fused without flow")
             (out / "flow.parquet").unlink(missing_ok=True)
+            (out / "keyframes.parquet").unlink(missing_ok=True)
         timings["flow_s"] = time.perf_counter() - t0
     else:
         (out / "flow.parquet").unlink(missing_ok=True)
+        (out / "keyframes.parquet").unlink(missing_ok=True)
     t0 = time.perf_counter()
     say("fuse")
     run_fuse(out, Path(noise) if noise else None, datasheet=datasheet, values=values)

@@ -24,6 +24,26 @@ from stages.common import file_digest, flight_key, flight_logs, is_current, load
 
 FLOW_UNITS = {"t0_ns": "ns", "t1_ns": "ns", "rx": "rad", "ry": "rad", "rz": "rad", "residual_px": "px",
               "gyro_disagreement_deg": "deg", **{f"cov_{a}{b}": "rad^2" for a in "xyz" for b in "xyz"}}
+KEYFRAME_UNITS = FLOW_UNITS | {"up_x": "1", "up_y": "1", "up_z": "1", "parallax": "1",
+                               **{f"up_cov_{a}{b}": "rad^2" for a in "xyz" for b in "xyz"}}
+
+
+def keyframe_columns(kf: dict) -> dict:
+    """keyframes.parquet's columns from the flow's keyframe measurements."""
+    cols = {"t0_ns": kf["t0_ns"], "t1_ns": kf["t1_ns"], "rx": kf["rotvec"][:, 0], "ry": kf["rotvec"][:, 1],
+            "rz": kf["rotvec"][:, 2]}
+    for i, a_ in enumerate("xyz"):
+        for j, b_ in enumerate("xyz"):
+            cols[f"cov_{a_}{b_}"] = kf["cov"][:, i, j]
+    cols |= {"ok": kf["ok"], "reason": pa.array(kf["reason"], pa.string()),
+             "gyro_disagreement_deg": kf["gyro_disagreement_deg"],
+             "up_x": kf["up"][:, 0], "up_y": kf["up"][:, 1], "up_z": kf["up"][:, 2]}
+    for i, a_ in enumerate("xyz"):
+        for j, b_ in enumerate("xyz"):
+            cols[f"up_cov_{a_}{b_}"] = kf["up_cov"][:, i, j]
+    return cols | {"up_ok": kf["up_ok"], "up_reason": pa.array(kf["up_reason"], pa.string()),
+                   "parallax": kf["parallax"], "common": kf["common"], "inliers": kf["inliers"],
+                   "residual_px": kf["residual_px"]}
 
 
 def iter_frames(path: Path, undecodable: list[int], span: tuple[int, int] | None = None):
@@ -128,8 +148,10 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
     cols |= {"tracks": res.tracks, "inliers": res.inliers, "residual_px": res.residual_px,
              "method": pa.array(res.method), "ok": res.ok, "reason": pa.array(res.reason),
              "gyro_disagreement_deg": res.gyro_disagreement_deg}
+
     summary = {
-        "pairs": int(res.ok.size), "ok": int(res.ok.sum()),
+        "pairs": int(res.ok.size), "ok": int(res.ok.sum()), "keyframes": int(res.keyframes["ok"].size),
+        "keyframe_rotations_ok": int(res.keyframes["ok"].sum()), "ground_normals_ok": int(res.keyframes["up_ok"].sum()),
         "time_offset_s": res.time_offset_s, "time_offset_source": res.time_offset_source,
         "time_offset_estimate_s": None if not np.isfinite(res.time_offset_estimate_s) else res.time_offset_estimate_s,
         "time_offset_estimate_sigma_s": None if not np.isfinite(res.time_offset_sigma_s) else res.time_offset_sigma_s,
@@ -137,6 +159,9 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
         "undecodable_frames": len(undecodable),
         "frame": "body FLU; rotation vector of R_b0b1 (body at t1 relative to body at t0); times on the IMU clock",
     }
+    write_table(pa.table(keyframe_columns(res.keyframes)), out / "keyframes.parquet", KEYFRAME_UNITS, metadata={
+        "frame": "body FLU; rotation vector of R_b0b1 from keyframe (t0) to frame (t1), chained; up_*: world up "
+                 "in the body frame at t1 from the ground plane's normal; times on the IMU clock"})
     write_table(pa.table(cols), out / "flow.parquet", FLOW_UNITS, metadata=summary)
     with atomic_path(out / "flow_quality.png", suffix=".png") as tmp:
         plot_flow_quality(pq.read_table(out / "flow.parquet").to_pandas(), tmp)
@@ -163,7 +188,7 @@ def main() -> None:
         if is_current(out, "flow", key):
             return None
         if not (flight / "frames.parquet").exists():
-            for stale in ("flow.parquet", "flow_quality.png"):
+            for stale in ("flow.parquet", "keyframes.parquet", "flow_quality.png"):
                 (out / stale).unlink(missing_ok=True)
             line = f"{name}: no camera frames, no flow"
         else:

@@ -47,10 +47,20 @@ def noise_request(noise_file: Path | None = None, datasheet: str | None = None,
 
 
 def flow_measurements(fl) -> dict:
-    """flow.parquet's rows as the filter takes them: t0_ns, t1_ns, rotvec (n, 3), cov (n, 3, 3), ok."""
-    return {"t0_ns": fl["t0_ns"].to_numpy(), "t1_ns": fl["t1_ns"].to_numpy(), "rotvec": fl[["rx", "ry", "rz"]].to_numpy(),
-            "cov": fl[[f"cov_{i}{j}" for i in "xyz" for j in "xyz"]].to_numpy().reshape(-1, 3, 3),
-            "ok": fl["ok"].to_numpy()}
+    """flow.parquet's rows as the filter takes them: t0_ns, t1_ns, rotvec (n, 3), cov (n, 3, 3), ok; and
+    the camera's tilt measurements where the flow has them (up_t_ns, up (m, 3), up_cov (m, 3, 3))."""
+    out = {"t0_ns": fl["t0_ns"].to_numpy(), "t1_ns": fl["t1_ns"].to_numpy(), "rotvec": fl[["rx", "ry", "rz"]].to_numpy(),
+           "cov": fl[[f"cov_{i}{j}" for i in "xyz" for j in "xyz"]].to_numpy().reshape(-1, 3, 3),
+           "ok": fl["ok"].to_numpy()}
+    return out
+
+
+def with_keyframes(flow: dict, kf) -> dict:
+    """The flow dict with keyframes.parquet's ground normals as tilt events (up_t_ns, up (m, 3),
+    up_cov (m, 3, 3)): world up in the body frame at each keyframe measurement's end."""
+    m = kf["up_ok"].to_numpy(dtype=bool)
+    return flow | {"up_t_ns": kf["t1_ns"].to_numpy()[m], "up": kf[["up_x", "up_y", "up_z"]].to_numpy()[m],
+                   "up_cov": kf[[f"up_cov_{a}{b}" for a in "xyz" for b in "xyz"]].to_numpy()[m].reshape(-1, 3, 3)}
 
 
 def px4_estimate(att, t_ns: np.ndarray) -> np.ndarray:
@@ -82,6 +92,8 @@ def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None
     flow = None
     if (flow_dir / "flow.parquet").exists():
         flow = flow_measurements(pq.read_table(flow_dir / "flow.parquet").to_pandas())
+        if (flow_dir / "keyframes.parquet").exists():
+            flow = with_keyframes(flow, pq.read_table(flow_dir / "keyframes.parquet").to_pandas())
     truth = pq.read_table(flight / "truth.parquet").to_pandas() if (flight / "truth.parquet").exists() else None
     alignment = None
     segs = static_segments(t, g, a, min_duration_s=2.0)  # the filters' still start and the rest check's
@@ -180,7 +192,8 @@ def main() -> None:
     def one(name: str) -> str | None:
         flight, flow_dir, out = src / name, flow_root / name, dst / name
         inputs = {n: file_digest(flight / n) for n in ("imu.parquet", "truth.parquet", PX4_ATTITUDE)}
-        inputs |= {"flow.parquet": file_digest(flow_dir / "flow.parquet"), "noise": file_digest(noise) if noise else None}
+        inputs |= {"flow.parquet": file_digest(flow_dir / "flow.parquet"), "noise": file_digest(noise) if noise else None,
+                   "keyframes.parquet": file_digest(flow_dir / "keyframes.parquet")}
         key = flight_key("fuse", inputs, params, FUSE_CODE)
         if is_current(out, "fuse", key):
             return None

@@ -107,6 +107,8 @@ class FilterConfig:
     flow_gate: float = CHI2_3_999
     # The filter has no scale-factor state: a gyro scale error of this size makes its predicted
     # frame-to-frame rotation wrong in proportion to the rotation; added to the flow's covariance.
+    # (As rate-proportional process noise instead, the flow kept the heading through a yaw spin but
+    # gravity then pulled the tilt more: fused tilt 0.36 -> 0.65 deg on the simulated kinds.)
     flow_scale_error: float = 0.005
     flow_floor_rad: float = np.radians(0.005)
     # After this many consecutive rejected flow pairs, the bias covariance is widened by
@@ -116,6 +118,14 @@ class FilterConfig:
     # Zero-rate updates while the vehicle is motionless (a per-sample mask given to run_filter): the
     # gyro then reads its bias, so a bias that drifts on the ground is followed and yaw does not drift.
     use_zero_rate: bool = True
+    # The camera as a tilt reference (the ground plane's normal over a keyframe baseline, when the
+    # flow has it): its covariance plus this floor, gated at 99.9 % (2 dof).
+    use_camera_tilt: bool = True
+    camera_tilt_floor_rad: float = np.radians(0.1)
+    camera_tilt_gate: float = CHI2_2_999
+    # In motion, no gravity update within this time of an accepted camera tilt update: the specific
+    # force's direction carries the accelerations, the ground's normal does not.
+    camera_supersedes_gravity_s: float = 3.0
     # Upper bound of the adaptive noise scale's running average (a variance factor): the average
     # forgets with adapt_weight_* per update and never passes this (Huber still down-weights single
     # outliers beyond it).
@@ -346,6 +356,23 @@ def _adapt_noise(adapt, d2_nominal, dof, weight, huber_k, cap):
 
 
 @numba.njit(cache=True)
+def _apply_camera_tilt(R, b, P, up, cov, R_meas, H, floor2, gate):
+    """World up measured in the body frame by the camera (the ground's normal) when the attitude was
+    ``R_meas``: rotated into the current body frame, H = [[up_b]x, 0], noise its covariance (rank 2,
+    the radial direction carries no information) plus ``floor2`` I."""
+    Rrel = R.T @ R_meas
+    fb = Rrel @ up
+    h = R.T @ np.array([0.0, 0.0, 1.0])
+    H[:, :] = 0.0
+    H[0:3, 0:3] = _skew(h)
+    C = P @ H.T
+    Rm = Rrel @ cov @ Rrel.T
+    for i in range(3):
+        Rm[i, i] += floor2
+    return _apply(R, b, P, fb - h, C, H @ C + Rm, gate)
+
+
+@numba.njit(cache=True)
 def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, accel_sigma, H, tilt_floor2,
                    adapt, adapt_on, adapt_weight, accel_gate, adapt_cap):
     """The zero-rate and gravity measurements that waited for the open flow pair to close.
@@ -381,7 +408,8 @@ def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, a
 def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r, flow_cov, flow_ok,
          use_accel, use_flow, accel_sigma, accel_gate_g, accel_gate_rate, flow_gate, accel_every,
          flow_scale_error, flow_floor, recover_after, recover_bias, still, q_white, tilt_floor2,
-         adapt_on, adapt_w_accel, adapt_w_flow, accel_gate, accel_change_gate, adapt_cap):
+         adapt_on, adapt_w_accel, adapt_w_flow, accel_gate, accel_change_gate, adapt_cap,
+         cam_t, cam_up, cam_cov, cam_floor2, cam_gate, cam_hold_ns):
     n = t_ns.shape[0]
     Rs = np.zeros((n, 3, 3))
     bs = np.zeros((n, 3))
@@ -430,6 +458,19 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
     FSi = np.zeros((3, 3))
     FS = np.zeros((3, 3))
     FC = np.zeros((6, 3))
+    # Camera tilt measurements (world up in the body frame at cam_t) wait like gravity's.
+    mc = cam_t.shape[0]
+    ci = 0
+    while ci < mc and cam_t[ci] < t_ns[0]:
+        ci += 1
+    pend_cam = False
+    cam_f = np.zeros(3)
+    cam_C = np.zeros((3, 3))
+    R_pend_cam = np.eye(3)
+    n_cam_used = 0
+    n_cam_rejected = 0
+    last_cam = t_ns[0] - cam_hold_ns - 1  # time of the last camera tilt update
+    updates = np.zeros(n, np.int8)  # per sample: 1 gravity, 2 camera tilt, 4 zero rate, 8 flow
     Rs[0] = R
     bs[0] = b
     Ps[0] = P
@@ -485,6 +526,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
                     R, b, P, used, d2 = _apply(R, b, P, y, C, Sy, flow_gate)
                     if used:
                         n_flow_used += 1
+                        updates[k + 1] |= 8
                         rejected_run = 0
                     else:
                         n_flow_rejected += 1
@@ -501,8 +543,17 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
                                                    adapt_w_accel, accel_gate, adapt_cap)
                     n_zero_rate += pend_zr
                     n_accel_used += used
+                    updates[k + 1] |= (1 if used else 0) | (4 if pend_zr else 0)
                     pend_acc = False
                     pend_zr = False
+                if pend_cam:
+                    R, b, P, used, d2 = _apply_camera_tilt(R, b, P, cam_f, cam_C, R_pend_cam, H, cam_floor2, cam_gate)
+                    n_cam_used += used
+                    n_cam_rejected += not used
+                    updates[k + 1] |= 2 if used else 0
+                    if used:
+                        last_cam = t_evt
+                    pend_cam = False
             else:
                 R_clone[:, :] = R
                 P0b[:, :] = P[0:3, 3:6]
@@ -543,7 +594,10 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
             fw_ring[ring_i] = fw
             ring_i = (ring_i + 1) % fw_ring.shape[0]
             ring_n += 1
-            if abs(fn - GRAVITY) < accel_gate_g * GRAVITY and wn < accel_gate_rate and steady:
+            # In motion the camera's vertical, when it has one, supersedes the specific force's (which
+            # carries every acceleration); at rest the specific force is gravity itself.
+            camera_holds = still_n < acc_n and tb - last_cam <= cam_hold_ns
+            if abs(fn - GRAVITY) < accel_gate_g * GRAVITY and wn < accel_gate_rate and steady and not camera_holds:
                 pend_f[:] = f_dir
                 R_pend[:, :] = R
                 pend_acc = True
@@ -551,20 +605,38 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
             gyr_sum[:] = 0.0
             still_n = 0
             acc_n = 0
+        while ci < mc and cam_t[ci] <= tb:
+            # Rotated from its instant to the step's end by the gyro (the two are < 1 step apart).
+            dRc = _exp((w_b - b) * ((tb - cam_t[ci]) * 1e-9))
+            cam_f[:] = dRc.T @ cam_up[ci]
+            cam_C[:, :] = dRc.T @ cam_cov[ci] @ dRc
+            R_pend_cam[:, :] = R
+            pend_cam = True
+            ci += 1
         if not pre_on and (pend_acc or pend_zr):
             R, b, P, used = _apply_pending(R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend,
                                            accel_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate,
                                            adapt_cap)
             n_zero_rate += pend_zr
             n_accel_used += used
+            updates[k + 1] |= (1 if used else 0) | (4 if pend_zr else 0)
             pend_acc = False
             pend_zr = False
+        if not pre_on and pend_cam:
+            R, b, P, used, d2 = _apply_camera_tilt(R, b, P, cam_f, cam_C, R_pend_cam, H, cam_floor2, cam_gate)
+            n_cam_used += used
+            n_cam_rejected += not used
+            updates[k + 1] |= 2 if used else 0
+            if used:
+                last_cam = tb
+            pend_cam = False
         Rs[k + 1] = R
         bs[k + 1] = b
         Ps[k + 1] = P
     return (Rs, bs, Ps, n_flow_used, n_flow_rejected, n_accel_used, n_zero_rate,
             adapt_acc[1] / adapt_acc[2] if adapt_acc[2] > 0 else 1.0,
-            adapt_flow[1] / adapt_flow[2] if adapt_flow[2] > 0 else 1.0, adapt_acc[3], adapt_flow[3])
+            adapt_flow[1] / adapt_flow[2] if adapt_flow[2] > 0 else 1.0, adapt_acc[3], adapt_flow[3],
+            n_cam_used, n_cam_rejected, updates)
 
 
 @dataclass
@@ -580,6 +652,9 @@ class FilterOutput:
     flow_noise_scale: float = 1.0  # mean adaptive scale of the flow noise over its pairs
     accel_noise_scale_max: float = 1.0  # largest scale of the gravity noise
     flow_noise_scale_max: float = 1.0
+    camera_tilt_used: int = 0  # tilt updates from the camera (the ground's normal)
+    camera_tilt_rejected: int = 0
+    updates: np.ndarray | None = None  # per sample: bit 1 gravity, 2 camera tilt, 4 zero rate, 8 flow
 
 
 def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.ndarray, b0: np.ndarray,
@@ -593,7 +668,10 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         flow = {"t0_ns": np.zeros(0, np.int64), "t1_ns": np.zeros(0, np.int64), "rotvec": np.zeros((0, 3)),
                 "cov": np.zeros((0, 3, 3)), "ok": np.zeros(0, bool)}
     order = np.argsort(flow["t0_ns"], kind="stable")
-    Rs, bs, Ps, fu, fr, au, zu, sa, sf, ma, mf = _run(
+    cam = camera_tilt_events(flow) if config.use_camera_tilt else None
+    if cam is None:
+        cam = (np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+    Rs, bs, Ps, fu, fr, au, zu, sa, sf, ma, mf, cu, cr, upd = _run(
         np.ascontiguousarray(t_ns, dtype=np.int64), np.ascontiguousarray(gyro, dtype=np.float64),
         np.ascontiguousarray(accel, dtype=np.float64), np.ascontiguousarray(R0, dtype=np.float64),
         np.ascontiguousarray(b0, dtype=np.float64), np.ascontiguousarray(P0, dtype=np.float64),
@@ -608,5 +686,17 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         float(config.recover_bias_rad_s), np.ascontiguousarray(still, dtype=np.int64), float(noise.white**2),
         float(config.accel_tilt_floor_rad**2) if config.use_accel else 0.0, bool(config.adaptive_noise),
         float(config.adapt_weight_accel), float(config.adapt_weight_flow), float(config.accel_gate),
-        float(config.accel_change_gate_rad), float(config.adapt_cap))
-    return FilterOutput(Rs, bs, Ps, int(fu), int(fr), int(au), int(zu), float(sa), float(sf), float(ma), float(mf))
+        float(config.accel_change_gate_rad), float(config.adapt_cap),
+        np.ascontiguousarray(cam[0], dtype=np.int64), np.ascontiguousarray(cam[1], dtype=np.float64),
+        np.ascontiguousarray(cam[2], dtype=np.float64), float(config.camera_tilt_floor_rad**2),
+        float(config.camera_tilt_gate), int(config.camera_supersedes_gravity_s * 1e9))
+    return FilterOutput(Rs, bs, Ps, int(fu), int(fr), int(au), int(zu), float(sa), float(sf), float(ma), float(mf),
+                        int(cu), int(cr), upd)
+
+
+def camera_tilt_events(flow: dict | None) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The camera's tilt measurements in a flow dict (keys ``up_t_ns``, ``up``, ``up_cov``), time-ordered."""
+    if flow is None or "up_t_ns" not in flow or len(flow["up_t_ns"]) == 0:
+        return None
+    order = np.argsort(flow["up_t_ns"], kind="stable")
+    return flow["up_t_ns"][order], flow["up"][order], flow["up_cov"][order]

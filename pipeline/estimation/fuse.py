@@ -249,6 +249,8 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
         out["fused"] = _entry(res)
         info["fused"] = {"flow_used": res.flow_used, "flow_rejected": res.flow_rejected, "accel_used": res.accel_used,
                          "zero_rate_used": res.zero_rate_used,
+                         "tilt_updates": {"camera": res.camera_tilt_used, "accelerometer": res.accel_used,
+                                          "camera_rejected": res.camera_tilt_rejected},
                          "mean_noise_scale": {"accel": round(res.accel_noise_scale, 3),
                                               "flow": round(res.flow_noise_scale, 3)},
                          "max_noise_scale": {"accel": round(res.accel_noise_scale_max, 3),

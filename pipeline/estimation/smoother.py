@@ -40,8 +40,12 @@ def reverse_flow(flow: dict | None) -> dict | None:
         return None
     R01 = Rotation.from_rotvec(np.array(flow["rotvec"], dtype=float).reshape(-1, 3)).as_matrix()  # a copy: scipy refuses read-only views
     cov = np.einsum("nij,njk,nlk->nil", R01, np.asarray(flow["cov"], dtype=float), R01)
-    return {"t0_ns": -np.asarray(flow["t1_ns"], dtype=np.int64), "t1_ns": -np.asarray(flow["t0_ns"], dtype=np.int64),
-            "rotvec": -np.asarray(flow["rotvec"], dtype=float), "cov": cov, "ok": np.asarray(flow["ok"], dtype=bool)}
+    out = {"t0_ns": -np.asarray(flow["t1_ns"], dtype=np.int64), "t1_ns": -np.asarray(flow["t0_ns"], dtype=np.int64),
+           "rotvec": -np.asarray(flow["rotvec"], dtype=float), "cov": cov, "ok": np.asarray(flow["ok"], dtype=bool)}
+    if "up_t_ns" in flow:  # tilt measurements are of an instant: only their times reverse
+        out |= {"up_t_ns": -np.asarray(flow["up_t_ns"], dtype=np.int64)[::-1], "up": np.asarray(flow["up"])[::-1],
+                "up_cov": np.asarray(flow["up_cov"])[::-1]}
+    return out
 
 
 def _negated_bias(P: np.ndarray) -> np.ndarray:
@@ -61,7 +65,9 @@ def run_backward(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R_end: n
                      reverse_flow(flow), None if still is None else still[::-1])
     return FilterOutput(res.R[::-1].copy(), -res.bias[::-1], _negated_bias(res.P[::-1]), res.flow_used,
                         res.flow_rejected, res.accel_used, res.zero_rate_used, res.accel_noise_scale,
-                        res.flow_noise_scale)
+                        res.flow_noise_scale, camera_tilt_used=res.camera_tilt_used,
+                        camera_tilt_rejected=res.camera_tilt_rejected,
+                        updates=None if res.updates is None else res.updates[::-1].copy())
 
 
 @numba.njit(cache=True)
@@ -82,7 +88,8 @@ def _times_exp(R, v):
     return out
 
 
-def combine_two_filters(fwd: FilterOutput, bwd: FilterOutput, tilt_floor_rad: float = 0.0) -> FilterOutput:
+def combine_two_filters(fwd: FilterOutput, bwd: FilterOutput, tilt_floor_rad: float = 0.0,
+                        keep_forward_heading: bool = True) -> FilterOutput:
     """The covariance-weighted combination of a forward and a backward estimate at every sample.
     ``tilt_floor_rad``: the filters' floor on the tilt sigma (FilterConfig.accel_tilt_floor_rad), an
     error common to both passes that their combination cannot average away: kept in the result."""
@@ -99,8 +106,20 @@ def combine_two_filters(fwd: FilterOutput, bwd: FilterOutput, tilt_floor_rad: fl
     S = 0.5 * (S + np.swapaxes(S, 1, 2))
     # K = P_f S^-1, computed as (S^-1 P_f)^T since both are symmetric.
     K = np.swapaxes(np.linalg.solve(S, fwd.P), 1, 2)
+    if keep_forward_heading:
+        # The optimal gain still moves the heading through its forward correlation with the bias;
+        # that correlation is a linearisation of many seconds of turns and it moved the heading the
+        # wrong way (smoothed heading errors 1.5-2x the forward's on the simulated kinds). The heading
+        # row is taken out of the gain (K' = M K, M removing the rotation about world up) and the
+        # covariance follows the gain actually used (Joseph form, valid for any gain).
+        M = np.tile(np.eye(6), (u.shape[0], 1, 1))
+        M[:, 0:3, 0:3] -= np.einsum("ni,nj->nij", u, u)
+        K = M @ K
+        I_K = np.eye(6)[None] - K
+        P = I_K @ fwd.P @ np.swapaxes(I_K, 1, 2) + K @ Pb @ np.swapaxes(K, 1, 2)
+    else:
+        P = fwd.P - K @ fwd.P
     dx = np.einsum("nij,nj->ni", K, d)
-    P = fwd.P - K @ fwd.P
     P = 0.5 * (P + np.swapaxes(P, 1, 2))
     R = _times_exp(np.ascontiguousarray(fwd.R), np.ascontiguousarray(dx[:, 0:3]))
     if tilt_floor_rad > 0:

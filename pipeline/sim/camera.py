@@ -106,19 +106,31 @@ class GroundTexture:
 
     levels: tuple[np.ndarray, ...]
     texel_m: float
+    # Fine detail (grain, grass blades) at texel_m / DETAIL_FACTOR, blended in where the camera is so
+    # close that level 0 is magnified (on the ground, landing): deviations [DN] offset by 128.
+    detail: np.ndarray | None = None
 
     @property
     def period_m(self) -> float:
         return self.levels[0].shape[1] * self.texel_m
 
 
-def make_ground_texture(size_px: int = 2048, texel_m: float = 0.06, seed: int = 0) -> GroundTexture:
-    """Natural-looking, seamlessly periodic ground: 1/f noise shaped into fields, tracks and clutter.
+GROUNDS = ("natural", "grass")
+DETAIL_FACTOR = 16
+
+
+def make_ground_texture(size_px: int = 2048, texel_m: float = 0.06, seed: int = 0,
+                        style: str = "natural") -> GroundTexture:
+    """Seamlessly periodic ground. ``natural``: 1/f noise shaped into fields, tracks and clutter, full
+    contrast. ``grass``: what a nadir photo of a mown lawn shows (:func:`_grass`), low contrast and
+    self-similar, with paths, tree crowns and their shadows.
 
     Natural images have amplitude spectra close to 1/f; filtering white noise in the Fourier domain
     gives a periodic image at once. A second, coarser field is thresholded into patches with hard
     edges so that corners exist at every scale.
     """
+    if style not in GROUNDS:
+        raise ValueError(f"unknown ground {style!r}; choose one of {', '.join(GROUNDS)}")
     rng = np.random.default_rng(seed)
     fy = np.fft.fftfreq(size_px)[:, None]
     fx = np.fft.rfftfreq(size_px)[None, :]
@@ -131,17 +143,77 @@ def make_ground_texture(size_px: int = 2048, texel_m: float = 0.06, seed: int = 
         img = np.fft.irfft2(spec * lowpass / f**exponent, s=(size_px, size_px))
         return (img - img.mean()) / img.std()
 
+    if style == "grass":
+        tex = _pyramid(_grass(size_px, texel_m, rng, field_with), texel_m)
+        return _with_detail(tex, rng, 8.0)
     fine = field_with(1.0)
     patches = np.tanh(3.0 * field_with(1.6))
     img = 0.55 * patches + 0.45 * fine
     img = (img - img.min()) / (img.max() - img.min())
     base = np.clip(img * 235.0 + 10.0, 0, 255).astype(np.uint8)
-    base = cv2.equalizeHist(base)
+    return _with_detail(_pyramid(cv2.equalizeHist(base), texel_m), rng, 20.0)
+
+
+def _with_detail(tex: GroundTexture, rng: np.random.Generator, amplitude_dn: float, size_px: int = 1024) -> GroundTexture:
+    """The texture with a periodic detail tile of 1/f^0.7 noise (std ``amplitude_dn``)."""
+    fy = np.fft.fftfreq(size_px)[:, None]
+    fx = np.fft.rfftfreq(size_px)[None, :]
+    f = np.sqrt(fx * fx + fy * fy)
+    f[0, 0] = 1.0
+    spec = np.fft.rfft2(rng.standard_normal((size_px, size_px)).astype(np.float32))
+    img = np.fft.irfft2(spec * np.exp(-(f / 0.35) ** 2) / f**0.7, s=(size_px, size_px))
+    img = (img - img.mean()) / img.std() * amplitude_dn
+    return GroundTexture(tex.levels, tex.texel_m, np.clip(img + 128.0, 0, 255).astype(np.uint8))
+
+
+def _pyramid(base: np.ndarray, texel_m: float) -> GroundTexture:
     levels = [base]
     while levels[-1].shape[0] > 64:
         h, w = levels[-1].shape
         levels.append(cv2.resize(levels[-1], (w // 2, h // 2), interpolation=cv2.INTER_AREA))
     return GroundTexture(levels=tuple(levels), texel_m=float(texel_m))
+
+
+def _grass(size_px: int, texel_m: float, rng: np.random.Generator, field_with) -> np.ndarray:
+    """A mown lawn seen from above: low-contrast grass (nearly white noise at the blade scale, +-6 DN,
+    over +-8 DN of slow 1/f^1.5 patchiness: the same at every place, so patches look alike), faint
+    mowing stripes, a few light paths with soft edges, and tree crowns with the shadows they cast
+    (dark, soft-edged, all towards the same side). Periodic like the natural ground (shapes drawn
+    with wrap-around)."""
+    n = size_px
+    img = 105.0 + 6.0 * field_with(0.3) + 8.0 * field_with(1.5)
+    yy, xx = np.mgrid[0:n, 0:n].astype(np.float32)
+    stripe_px = max(int(round(1.5 / texel_m)), 4)  # 1.5-m mower passes, alternately lighter and darker
+    k = max(int(round(n / (2 * stripe_px))), 1)
+    img += 4.0 * np.sign(np.sin(np.pi * k * xx / n * 2.0)) * 0.5
+    paths = np.zeros((n, n), np.float32)
+    for _ in range(3):
+        # A path: a periodic sinuous line across the tile, 1-2 m wide.
+        phase, amp = rng.uniform(0, 2 * np.pi), rng.uniform(0.05, 0.15) * n
+        centre = rng.uniform(0, n) + amp * np.sin(2 * np.pi * xx / n + phase)
+        d = np.abs(((yy - centre) + n / 2) % n - n / 2) if rng.random() < 0.5 else \
+            np.abs(((xx - centre.T) + n / 2) % n - n / 2)
+        width = rng.uniform(1.0, 2.0) / texel_m
+        paths = np.maximum(paths, np.clip(1.0 - (d - width / 2) / (0.3 / texel_m), 0.0, 1.0))
+    img = img * (1.0 - paths) + paths * (150.0 + 5.0 * field_with(0.5))
+    crowns = np.zeros((n, n), np.uint8)
+    shadows = np.zeros((n, n), np.uint8)
+    sun = rng.uniform(0, 2 * np.pi)
+    for _ in range(int(rng.integers(8, 16))):
+        cx, cy = rng.uniform(0, n, 2)
+        r = rng.uniform(2.0, 4.0) / texel_m
+        sx, sy = 1.6 * r * np.cos(sun), 1.6 * r * np.sin(sun)
+        for ox in (-n, 0, n):
+            for oy in (-n, 0, n):
+                cv2.ellipse(shadows, (int(cx + sx + ox), int(cy + sy + oy)), (int(1.6 * r), int(r)),
+                            float(np.degrees(sun)), 0, 360, 255, -1)
+                cv2.circle(crowns, (int(cx + ox), int(cy + oy)), int(r), 255, -1)
+    soft = max(int(0.4 / texel_m) | 1, 3)
+    shadow = cv2.GaussianBlur(shadows, (soft, soft), 0).astype(np.float32) / 255.0
+    crown = cv2.GaussianBlur(crowns, (soft, soft), 0).astype(np.float32) / 255.0
+    img = img * (1.0 - 0.45 * shadow)
+    img = img * (1.0 - crown) + crown * (60.0 + 14.0 * field_with(0.8))
+    return np.clip(img, 0, 255).astype(np.uint8)
 
 
 @dataclass
@@ -189,6 +261,26 @@ class FrameRenderer:
         R_cw = R_wc.T
         return R_cw @ np.column_stack([np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]), -p_wc])
 
+    def _sample(self, tex: np.ndarray, texel: float, p_wc: np.ndarray, H_norm_ground: np.ndarray) -> np.ndarray:
+        """The periodic texture ``tex`` of texel size ``texel`` [m] seen through H, as float32."""
+        cam = self.camera
+        period = tex.shape[1] * texel
+        # Texture coordinates: column along +X (east), row along -Y (north up); the origin is moved by
+        # whole periods next to the camera so that coordinates stay small (remap uses 16-bit integers).
+        ox = p_wc[0] - np.mod(p_wc[0], period)
+        oy = p_wc[1] - np.mod(p_wc[1], period)
+        A = np.array([[1.0 / texel, 0.0, -ox / texel], [0.0, -1.0 / texel, oy / texel], [0.0, 0.0, 1.0]])
+        M = A @ np.linalg.inv(H_norm_ground)  # normalised coordinates -> texture pixels
+        if self._canvas is None:
+            img = cv2.warpPerspective(tex, M @ np.linalg.inv(cam.K), (cam.width, cam.height),
+                                      flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_WRAP)
+        else:
+            K_canvas, size, m1, m2 = self._canvas
+            ideal = cv2.warpPerspective(tex, M @ np.linalg.inv(K_canvas), size,
+                                        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_WRAP)
+            img = cv2.remap(ideal, m1, m2, interpolation=cv2.INTER_LINEAR)
+        return img.astype(np.float32)
+
     def render(self, R_wb: np.ndarray, p_wb: np.ndarray, gain: float = 1.0,
                rng: np.random.Generator | None = None) -> np.ndarray:
         """One mono8 frame for body attitude ``R_wb`` (body->world) and position ``p_wb`` [m]."""
@@ -197,26 +289,15 @@ class FrameRenderer:
         height = max(p_wc[2], 1e-3)
         gsd = height / max(cam.fx, cam.fy)
         level = int(np.clip(np.floor(np.log2(max(gsd / self.texture.texel_m, 1.0))), 0, len(self.texture.levels) - 1))
-        tex = self.texture.levels[level]
-        texel = self.texture.texel_m * 2**level
-        period = tex.shape[1] * texel
-        # Texture coordinates: column along +X (east), row along -Y (north up); the origin is moved by
-        # whole periods next to the camera so that coordinates stay small (remap uses 16-bit integers).
-        ox = p_wc[0] - np.mod(p_wc[0], period)
-        oy = p_wc[1] - np.mod(p_wc[1], period)
-        A = np.array([[1.0 / texel, 0.0, -ox / texel], [0.0, -1.0 / texel, oy / texel], [0.0, 0.0, 1.0]])
         H_norm_ground = self.ground_homography(R_wc, p_wc)
-        M = A @ np.linalg.inv(H_norm_ground)  # normalised coordinates -> texture pixels
-        if self._canvas is None:
-            M_pix = M @ np.linalg.inv(cam.K)
-            img = cv2.warpPerspective(tex, M_pix, (cam.width, cam.height),
-                                      flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_WRAP)
-        else:
-            K_canvas, size, m1, m2 = self._canvas
-            ideal = cv2.warpPerspective(tex, M @ np.linalg.inv(K_canvas), size,
-                                        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_WRAP)
-            img = cv2.remap(ideal, m1, m2, interpolation=cv2.INTER_LINEAR)
-        out = img.astype(np.float32)
+        out = self._sample(self.texture.levels[level], self.texture.texel_m * 2**level, p_wc, H_norm_ground)
+        # Close to the ground level 0 is magnified into blur; the detail tile adds what a real
+        # surface shows there (fading out as the ground sampling distance reaches the texel).
+        detail = self.texture.detail
+        weight = 1.0 - 4.0 * gsd / self.texture.texel_m  # from 0 at a quarter-texel GSD (6 m at 0.06 m, f 420)
+        if detail is not None and weight > 0.0:
+            d = self._sample(detail, self.texture.texel_m / DETAIL_FACTOR, p_wc, H_norm_ground)
+            out += np.float32(weight) * (d - np.float32(128.0))
         out *= self._vignette * np.float32(gain)
         if rng is not None and self.noise_std > 0:
             # cv2.randn is ~10x faster than numpy here; seeding it from our generator keeps runs reproducible.

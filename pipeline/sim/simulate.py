@@ -20,12 +20,13 @@ import numpy as np
 
 from pipeline.errors import ConfigError
 from pipeline.formats import messages as msgs
-from pipeline.sim.camera import (CameraMount, ExposureModel, FrameRenderer, PinholeCamera, make_ground_texture,
+from pipeline.sim.camera import (GROUNDS, CameraMount, ExposureModel, FrameRenderer, PinholeCamera, make_ground_texture,
                                  misaligned_mount)
 from pipeline.sim.imu_model import ImuErrorStream, ImuModel, preset
 from pipeline.formats.logwriter import LogWriter, infer_format, open_log_writer
 from pipeline.constants import GRAVITY
-from pipeline.sim.trajectory import SurveyPlan, Trajectory, static_trajectory, survey_flight
+from pipeline.sim.trajectory import (DYNAMICS, SurveyPlan, Trajectory, figure_eight_flight, static_trajectory,
+                                     survey_flight, windy_survey_flight)
 from pipeline.so3 import quat_from_matrix
 from pipeline.tables import write_json
 
@@ -48,6 +49,10 @@ class SimConfig:
     """Everything that defines a simulated log (SI units)."""
 
     kind: str = "flight"
+    # Flight dynamics (pipeline.sim.trajectory): "coupled" (a multirotor survey, attitude from the
+    # thrust), "independent" (a figure-eight with roll and pitch of their own), "drag_wind" (the
+    # survey with rotor drag and a gusty wind).
+    dynamics: str = "coupled"
     duration_s: float = 180.0
     seed: int = 0
     imu_rate_hz: float = 200.0
@@ -69,6 +74,7 @@ class SimConfig:
     exposure_changes: bool = True
     texture_px: int = 2048
     texel_m: float = 0.06
+    ground: str = "natural"  # or "grass": low-contrast lawn, paths, trees' crowns and shadows
     truth: bool = True
     truth_rate_hz: float = 100.0
     start_time_ns: int = DEFAULT_START_NS
@@ -84,6 +90,10 @@ class SimConfig:
             raise ConfigError("rates must be positive")
         if self.image_format not in ("jpeg", "raw"):
             raise ConfigError(f"unknown image format {self.image_format!r}; choose jpeg or raw")
+        if self.ground not in GROUNDS:
+            raise ConfigError(f"unknown ground {self.ground!r}; choose one of {', '.join(GROUNDS)}")
+        if self.dynamics not in DYNAMICS:
+            raise ConfigError(f"unknown dynamics {self.dynamics!r}; choose one of {', '.join(DYNAMICS)}")
         if not 0.0 <= self.imu_drop_rate < 1.0:
             raise ConfigError("imu drop rate must be in [0, 1)")
 
@@ -98,8 +108,16 @@ def truth_path_for(log_path: str | Path) -> Path:
 def build_trajectory(cfg: SimConfig) -> Trajectory:
     if cfg.kind == "static":
         return static_trajectory(cfg.duration_s, height_m=0.0, yaw_rad=0.0)
+    plan = dataclasses.replace(cfg.plan, duration_s=cfg.duration_s)
+    # The trajectory's own random draws (wind, tilt, figure-eight) come from a generator of their
+    # own, so the coupled flights' logs stay what they were for a given seed.
+    rng = np.random.default_rng([cfg.seed, 14])
     try:
-        return survey_flight(dataclasses.replace(cfg.plan, duration_s=cfg.duration_s))
+        if cfg.dynamics == "independent":
+            return figure_eight_flight(plan, rng)
+        if cfg.dynamics == "drag_wind":
+            return windy_survey_flight(plan, rng)
+        return survey_flight(plan)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
 
@@ -207,7 +225,7 @@ def simulate(cfg: SimConfig, out_path: str | Path, fmt: str | None = None, compr
                              amplitude=0.12 if cfg.exposure_changes else 0.0,
                              step_rate_hz=1.0 / 30.0 if cfg.exposure_changes else 0.0)
     if cfg.camera:
-        texture = make_ground_texture(cfg.texture_px, cfg.texel_m, seed=int(rng.integers(2**31)))
+        texture = make_ground_texture(cfg.texture_px, cfg.texel_m, seed=int(rng.integers(2**31)), style=cfg.ground)
         renderer = FrameRenderer(camera, mount, texture, noise_std=cfg.noise_std_dn)
 
     start = int(cfg.start_time_ns)
@@ -335,6 +353,7 @@ def simulate(cfg: SimConfig, out_path: str | Path, fmt: str | None = None, compr
             "frame_time": "stamp = exposure time on the IMU clock - timeshift_cam_imu",
         },
         "trajectory": {
+            "dynamics": traj.dynamics,
             "phases": [dataclasses.asdict(p) for p in traj.phases],
             "motors_on_s": list(traj.motors) if traj.motors else None,
             "plan": dataclasses.asdict(cfg.plan) if cfg.kind == "flight" else None,

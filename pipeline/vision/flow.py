@@ -1,4 +1,5 @@
-"""Frame stream -> body-frame rotation measurements: tracks, rotation, frames, time, quality."""
+"""Frame stream -> body-frame measurements: the rotation between consecutive frames and, over
+keyframe baselines, the ground's normal (the vertical: a tilt reference); tracks, frames, time, quality."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import cv2
 import numpy as np
 
 from pipeline.so3 import matrix_to_rotvec, quat_from_rotvec, quat_to_matrix
+from pipeline.vision.keyframe import KeyframeConfig, KeyframeMeasurement, keyframe_measurement
 from pipeline.vision.gyro_prior import GyroAttitude, TiltPrior
 from pipeline.vision.rotation import rotation_from_flow
 from pipeline.vision.time_offset import estimate_time_offset
@@ -50,9 +52,18 @@ class FlowConfig:
     # the least-squares covariance is optimistic; this factor, measured on simulated flights (median
     # NEES of ok measurements), makes it honest.
     cov_scale: float = 2.0
+    # Scale change between frames (|t_z / d|: a climb or descent near the ground): Lucas-Kanade's
+    # translational patches are then biased, by about zoom_error_deg x |t_z/d| degrees in rotation
+    # (measured on simulated climbs: 0.02-0.06 deg a pair at 3-6 % zoom a frame), always the same way
+    # for a whole climb. The bias is added to the covariance; beyond max_zoom the pair is flagged.
+    zoom_error_deg: float = 1.0
+    max_zoom: float = 0.03
     smooth_translation: bool = False  # prior: t/d changes little between pairs (lags when accelerating)
     normal_sigma_deg: float = 3.0  # trust in the tilt prior (gyro drift since the still start)
     time_offset: str | float = "auto"  # "auto" (estimate), "camchain", or seconds
+    # Rotation and ground normal over keyframe baselines (pipeline.vision.keyframe); None: not measured.
+    keyframe: KeyframeConfig | None = field(default_factory=KeyframeConfig)
+    keyframe_gate_deg: float = 1.0  # keyframe rotations further than this from the gyro's are flagged
 
 
 @dataclass
@@ -72,6 +83,9 @@ class FlowResult:
     time_offset_sigma_s: float
     time_offset_source: str
     gyro_disagreement_deg: np.ndarray
+    # Keyframe measurements (columns of keyframes.parquet: t0_ns, t1_ns, rotvec, cov, ok, reason, and
+    # up, up_cov, up_ok, up_reason: world up in the body frame at t1 from the ground's normal).
+    keyframes: dict | None = None
 
 
 def _predictor(model: CameraModel, R_c0c1: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
@@ -117,6 +131,8 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
     shift0 = model.timeshift_s if cfg.time_offset in ("auto", "camchain") else float(cfg.time_offset)
     R_bc = model.R_body_cam
     rows = []
+    kcfg = cfg.keyframe
+    key = None  # (frame index, t_cam, track ids, pixels)
     prev_t = None
     prev_img = None
     u_prev = None
@@ -148,11 +164,37 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
                 essential_wait = 20
             good = fr.method == "homography" and fr.inliers >= cfg.min_inliers
             u_prev = fr.u if (good and cfg.smooth_translation) else None  # restarts after a bad pair
-            rows.append((prev_t, t_cam, fr))
+            km = None
+            if kcfg is not None:
+                if key is None or key[0] == i - 1:
+                    # The keyframe's tracks include the corners detected on it for this step.
+                    key = (i - 1, prev_t, step.ids, step.prev)
+                else:
+                    common, a, b = np.intersect1d(key[2], step.ids, assume_unique=True, return_indices=True)
+                    if (t_cam - key[1]) * 1e-9 >= kcfg.max_s or common.size < max(kcfg.min_share * key[2].size,
+                                                                                  kcfg.min_common):
+                        km = _keyframe_pair((key[0], key[1], key[3]), t_cam, step.cur[b], a, model, gyro, tilt,
+                                            shift0, cfg)
+                        key = (i, t_cam, step.ids, step.cur)
+            rows.append((prev_t, t_cam, fr, km))
         prev_t, prev_img = t_cam, img
         if progress:
             progress(i)
     return rows
+
+
+def _keyframe_pair(key, t_cam: int, cur: np.ndarray, a: np.ndarray, model: CameraModel,
+                   gyro: GyroAttitude | None, tilt: TiltPrior | None, shift0: float, cfg: FlowConfig):
+    """(t_key, t_now, measurement) from the keyframe's tracks still alive now (:func:`keyframe_measurement`)."""
+    R_bc = model.R_body_cam
+    shift = int(round(shift0 * 1e9))
+    t_key, key_pts = key[1], key[2]
+    prior = np.eye(3)
+    if gyro is not None and gyro.covers(np.array([t_key + shift, t_cam + shift])).all():
+        r_b = gyro.relative(np.array([t_key + shift]), np.array([t_cam + shift]))[0]
+        prior = R_bc.T @ quat_to_matrix(quat_from_rotvec(r_b)) @ R_bc
+    n_prior = tilt.ground_normal_cam(t_cam + shift) if tilt is not None else None
+    return t_key, t_cam, keyframe_measurement(key_pts[a], cur, model.K, model.dist, prior, n_prior, cfg.keyframe)
 
 
 def finish_flow(rows: list[tuple[int, int, object]], model: CameraModel, gyro: GyroAttitude | None,
@@ -168,12 +210,17 @@ def finish_flow(rows: list[tuple[int, int, object]], model: CameraModel, gyro: G
     rotvec = rot_c @ R_bc.T  # body frame: R_b0b1 = R_bc R_c0c1 R_bc^T, so r_b = R_bc r_c
     with np.errstate(invalid="ignore"):  # failed fits carry an infinite covariance on purpose
         cov = cfg.cov_scale * np.array([R_bc @ r[2].cov @ R_bc.T for r in rows]).reshape(n, 3, 3)
+    zoom = np.array([abs(r[2].u[2]) if r[2].u is not None else 0.0 for r in rows], dtype=np.float64)
+    cov = cov + (np.radians(cfg.zoom_error_deg) * zoom)[:, None, None] ** 2 * np.eye(3)[None]
     tracks = np.array([r[2].tracks for r in rows], dtype=np.int64)
     inliers = np.array([r[2].inliers for r in rows], dtype=np.int64)
     resid = np.array([r[2].residual_px for r in rows], dtype=np.float64)
     method = [r[2].method for r in rows]
 
     ok, reason = _quality(cfg, method, tracks, inliers, resid, cov)
+    for j in np.nonzero(ok & (zoom > cfg.max_zoom))[0]:
+        ok[j] = False
+        reason[j] = f"zooming {100 * zoom[j]:.1f} % a frame (climb or descent near the ground)"
     # Time: the offset from the data, or as given.
     est, est_sigma = float("nan"), float("nan")
     if gyro is not None and n:
@@ -204,8 +251,40 @@ def finish_flow(rows: list[tuple[int, int, object]], model: CameraModel, gyro: G
         for j in np.nonzero(bad & ok)[0]:
             reason[j] = f"disagrees with the gyro by {disagreement[j]:.2f} deg"
         ok &= ~bad
+    keyframes = _keyframe_table([r[3] for r in rows if len(r) > 3 and r[3] is not None], R_bc, shift, gyro, cfg)
     return FlowResult(t0, t1, rotvec, cov, tracks, inliers, resid, method, ok, reason, float(offset), float(est),
-                      float(est_sigma), source, disagreement)
+                      float(est_sigma), source, disagreement, keyframes)
+
+
+def _keyframe_table(kms: list, R_bc: np.ndarray, shift: int, gyro: GyroAttitude | None, cfg: FlowConfig) -> dict:
+    """The keyframe measurements as body-frame columns on the IMU clock, gated against the gyro."""
+    m = len(kms)
+    t0 = np.array([k[0] for k in kms], dtype=np.int64) + shift
+    t1 = np.array([k[1] for k in kms], dtype=np.int64) + shift
+    ms: list[KeyframeMeasurement] = [k[2] for k in kms]
+    rot_c = np.array([matrix_to_rotvec(x.R_c0c1) for x in ms]).reshape(m, 3)
+    rotvec = rot_c @ R_bc.T
+    with np.errstate(invalid="ignore"):
+        cov = np.array([R_bc @ x.cov_rot @ R_bc.T for x in ms]).reshape(m, 3, 3)
+    ok = np.array([x.rot_ok for x in ms], dtype=bool)
+    reason = [x.rot_reason for x in ms]
+    disagreement = np.full(m, np.nan)
+    if gyro is not None and m:
+        cover = gyro.covers(t0) & gyro.covers(t1)
+        disagreement = np.degrees(np.linalg.norm(gyro.relative(t0, t1) - rotvec, axis=1))
+        disagreement[~cover] = np.nan
+        for j in np.nonzero(cover & ok & (disagreement > cfg.keyframe_gate_deg))[0]:
+            ok[j] = False
+            reason[j] = f"disagrees with the gyro by {disagreement[j]:.2f} deg"
+    up = np.array([-(R_bc @ x.normal_c1) for x in ms]).reshape(m, 3)  # the normal points down, at the ground
+    up_cov = np.array([R_bc @ x.cov_c1 @ R_bc.T for x in ms]).reshape(m, 3, 3)
+    return {"t0_ns": t0, "t1_ns": t1, "rotvec": rotvec, "cov": cov, "ok": ok, "reason": reason,
+            "gyro_disagreement_deg": disagreement, "up": up, "up_cov": up_cov,
+            "up_ok": np.array([x.ok for x in ms], dtype=bool), "up_reason": [x.reason for x in ms],
+            "parallax": np.array([x.parallax for x in ms], dtype=np.float64),
+            "common": np.array([x.common for x in ms], dtype=np.int64),
+            "inliers": np.array([x.inliers for x in ms], dtype=np.int64),
+            "residual_px": np.array([x.residual_px for x in ms], dtype=np.float64)}
 
 
 def _quality(cfg: FlowConfig, method, tracks, inliers, resid, cov) -> tuple[np.ndarray, list[str]]:

@@ -129,7 +129,8 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
         return s
 
     best = min(range(count), key=score)
-    R10 = Rs[best]
+    U, _, Vt = np.linalg.svd(Rs[best])  # nearly pure rotations decompose into not quite orthonormal R
+    R10 = U @ Vt
     # decomposeHomographyMat scales H to unit second singular value: H = R + t n^T with d = 1.
     u = ts[best].ravel()
     nrm = ns[best].ravel()

@@ -1,6 +1,10 @@
 """Persistent sparse tracks: corners followed frame to frame by pyramidal Lucas-Kanade.
 
-Corners (Shi-Tomasi) are detected only when the live tracks run low, away from existing ones. Each
+Corners (Shi-Tomasi) are detected when the live tracks run low, away from existing ones, and when
+the tracks no longer cover the image: a climb (the image zooms out) or a turn herds the surviving
+tracks together, and tracks bunched in one part of the image cannot tell a rotation from a
+translation. Then the tracks of crowded cells are thinned (the oldest kept) and new corners are
+detected in the empty ones. Each
 step starts Lucas-Kanade from a predicted position (the gyro's rotation mapped through the camera
 model, when given), so a small window and one pyramid level suffice even in fast turns; a
 forward-backward check drops tracks that do not come back to where they started.
@@ -21,13 +25,15 @@ class TrackerConfig:
     quality: float = 0.01
     min_distance: int = 12
     block_size: int = 7
-    window: int = 11
+    window: int = 21  # low-contrast ground (a lawn) needs the larger window: median error 0.018 -> 0.013 deg
     levels: int = 1  # pyramid levels above the base (with a good prediction, one is enough)
     levels_unpredicted: int = 3
     fb_threshold_px: float = 1.0
     border_px: int = 8
     lk_iterations: int = 10
     retry_frames: int = 10  # after a detection that found little, wait this many frames before the next
+    grid: tuple[int, int] = (4, 3)  # coverage cells across x and y
+    min_coverage: float = 0.75  # re-detect when fewer of the cells than this hold a track
 
 
 @dataclass
@@ -68,6 +74,30 @@ class KltTracker:
         self._next_id += new.shape[0]
         return int(new.shape[0])
 
+    def _cells(self, shape: tuple[int, ...]) -> np.ndarray:
+        gx, gy = self.config.grid
+        h, w = shape[:2]
+        cx = np.clip((self._pts[:, 0] * (gx / w)).astype(np.int64), 0, gx - 1)
+        cy = np.clip((self._pts[:, 1] * (gy / h)).astype(np.int64), 0, gy - 1)
+        return cy * gx + cx
+
+    def _covered(self, shape: tuple[int, ...]) -> float:
+        gx, gy = self.config.grid
+        return np.unique(self._cells(shape)).size / (gx * gy) if self._pts.shape[0] else 0.0
+
+    def _thin(self, shape: tuple[int, ...]) -> None:
+        """Keep at most a fair share of tracks per cell (the oldest: lowest ids), so that detection
+        has room to add corners where the image has none."""
+        gx, gy = self.config.grid
+        cap = max(self.config.max_tracks // (gx * gy), 4)
+        cells = self._cells(shape)
+        order = np.lexsort((self._ids, cells))  # by cell, oldest first within a cell
+        sc = cells[order]
+        starts = np.searchsorted(sc, sc, side="left")
+        keep = np.zeros(cells.size, bool)
+        keep[order[np.arange(sc.size) - starts < cap]] = True
+        self._pts, self._ids = self._pts[keep], self._ids[keep]
+
     def step(self, img: np.ndarray, predict=None) -> TrackStep | None:
         """Track into ``img``; ``predict(points) -> points`` gives starting positions (or None)."""
         cfg = self.config
@@ -77,11 +107,14 @@ class KltTracker:
             return None
         detected = 0
         self._cooldown = max(self._cooldown - 1, 0)
-        if self._pts.shape[0] < cfg.min_tracks and self._cooldown == 0:
+        sparse = self._pts.shape[0] < cfg.min_tracks
+        if self._cooldown == 0 and (sparse or self._covered(self._img.shape) < cfg.min_coverage):
+            if not sparse:
+                self._thin(self._img.shape)
             detected = self._detect(self._img)
-            if self._pts.shape[0] < cfg.min_tracks:
-                # Little texture here (ground too close, blur): detection is the costly half of
-                # tracking, so do not retry on every frame.
+            if self._pts.shape[0] < cfg.min_tracks or self._covered(self._img.shape) < cfg.min_coverage:
+                # Little texture here (ground too close, blur, a uniform patch): detection is the
+                # costly half of tracking, so do not retry on every frame.
                 self._cooldown = cfg.retry_frames
         if self._pts.shape[0] == 0:
             self._img = img

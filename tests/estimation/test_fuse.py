@@ -140,3 +140,50 @@ def test_cli_fuse_takes_the_flow_from_its_own_folder_and_writes_where_asked(fuse
     assert {"fused", "fused_smoothed"} <= set(doc["estimators"]) and doc["truth_alignment"]["applied"] is False
     bad = flightfuse("fuse", str(flight), "--flow", str(tmp_path / "nowhere"))
     assert bad.returncode != 0 and "no flow.parquet" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_the_cameras_vertical_holds_the_tilt_where_the_accelerometer_misleads():
+    """A figure-eight whose roll and pitch have nothing to do with its accelerations: gravity updates
+    carry the horizontal acceleration, the ground's normal does not."""
+    from pipeline.sim.trajectory import SurveyPlan, figure_eight_flight
+    from pipeline.so3 import quat_from_matrix, quat_to_matrix
+
+    plan = SurveyPlan(duration_s=150.0, altitude_m=25.0, static_start_s=15.0)
+    traj = figure_eight_flight(plan, np.random.default_rng(4))
+    rng = np.random.default_rng(0)
+    t = np.arange(0.0, plan.duration_s, 1.0 / 200.0)
+    t_ns = np.round(t * 1e9).astype(np.int64)
+    R_true = traj.rotation(t)
+    gyro = traj.angular_velocity(t) + rng.normal(0, 2e-4 * np.sqrt(200.0), (t.size, 3))
+    accel = traj.specific_force(t, R_true) + rng.normal(0, 0.02, (t.size, 3))
+    # The camera's vertical at 5 Hz in flight, 0.2 deg noise, with its covariance.
+    k = np.nonzero((t > plan.static_start_s + 20.0) & (np.arange(t.size) % 40 == 0))[0]
+    up = np.einsum("nji,j->ni", R_true[k], [0.0, 0.0, 1.0])
+    sd = np.radians(0.2)
+    up = up + np.cross(rng.normal(0, sd, (k.size, 3)), up)
+    up /= np.linalg.norm(up, axis=1, keepdims=True)
+    cov = np.array([sd**2 * (np.eye(3) - np.outer(u, u)) for u in up])
+    flow = {"t0_ns": np.zeros(0, np.int64), "t1_ns": np.zeros(0, np.int64), "rotvec": np.zeros((0, 3)),
+            "cov": np.zeros((0, 3, 3)), "ok": np.zeros(0, bool), "up_t_ns": t_ns[k], "up": up, "up_cov": cov}
+    noise = GyroNoise(2e-4, 1e-5)
+    P0 = np.diag([np.radians(0.5) ** 2] * 3 + [np.radians(0.05) ** 2] * 3)
+    still = t < plan.static_start_s
+
+    def tilt_rmse(out):
+        up_est = np.einsum("nji,j->ni", out.R, [0.0, 0.0, 1.0])
+        up_ref = np.einsum("nji,j->ni", R_true, [0.0, 0.0, 1.0])
+        err = np.degrees(np.arccos(np.clip(np.sum(up_est * up_ref, axis=1), -1.0, 1.0)))
+        return float(np.sqrt(np.mean(err[t > plan.static_start_s] ** 2)))
+
+    with_cam = run_filter(t_ns, gyro, accel, R_true[0], np.zeros(3), P0, noise, FilterConfig(), flow, still)
+    without = run_filter(t_ns, gyro, accel, R_true[0], np.zeros(3), P0, noise,
+                         FilterConfig(use_camera_tilt=False), flow, still)
+    assert with_cam.camera_tilt_used > 0.9 * k.size and with_cam.camera_tilt_rejected < 0.05 * k.size
+    assert without.camera_tilt_used == 0
+    # Every update is marked in the per-sample record, by source.
+    assert np.count_nonzero(with_cam.updates & 2) == with_cam.camera_tilt_used
+    assert np.count_nonzero(with_cam.updates & 1) == with_cam.accel_used
+    print(tilt_rmse(with_cam), tilt_rmse(without), with_cam.accel_used, without.accel_used)
+    assert tilt_rmse(without) > 0.6  # gravity takes the accelerations for tilt (measured 0.83 deg)
+    assert tilt_rmse(with_cam) < 0.5 * tilt_rmse(without)
+    assert with_cam.accel_used < without.accel_used  # in motion the camera's vertical supersedes gravity's

@@ -60,10 +60,10 @@ def test_every_bad_measurement_is_flagged(flow_run):
     assert all(r for r, o in zip(res.reason, res.ok) if not o)  # a reason for every flag
 
 
-def test_the_blurry_static_start_on_the_ground_is_mostly_flagged(flow_run):
+def test_the_static_start_on_the_ground_is_measured_where_it_is_sharp(flow_run):
     res, err, truth = flow_run
     t = (res.t0_ns - res.t0_ns[0]) * 1e-9
-    first = t < 5.0  # 0.3 m above a ground texture with 4 cm texels: little usable texture
-    assert res.ok[first].mean() < 0.5
+    first = t < 5.0  # 0.3 m above the ground: the renderer's detail layer gives it texture
+    assert res.ok[first].mean() > 0.8
     # What passes the gates there is close to the true (zero) rotation.
-    assert np.all(err[first & res.ok] < 0.15)
+    assert np.all(err[first & res.ok] < 0.05)

@@ -1,0 +1,68 @@
+"""The whole chain (simulate -> ingest -> flow -> fuse) on each kind of flight dynamics: the coupled
+multirotor, a figure-eight whose roll and pitch are independent of its accelerations, and a
+multirotor with rotor drag in a gusty wind. Each has a still start and a gyro bias that drifts after
+it (a warm-up the still start cannot know). One seed each; benchmarks/bench_fuse_dynamics.py runs
+three seeds each at full length."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from pipeline.formats.ingest import ingest
+from pipeline.sim.simulate import SimConfig, simulate
+from pipeline.sim.trajectory import SurveyPlan
+from stages.flow import run_flow
+from stages.fuse import run_fuse
+
+NOISE_YAML = """
+gyro:
+  filter: {white: 2.0e-4, bias_instability: 4.8e-5, rate_random_walk: 3.0e-6, correlation_time_s: 100.0}
+rate_hz: 200.0
+"""
+
+
+def dynamics_flight(dynamics: str, seed: int, duration_s: float = 150.0, **kw) -> SimConfig:
+    """The benchmark's flights: 25 m, a 15-s still start, a gyro warm-up of 0.01-0.02 deg/s."""
+    plan = dataclasses.replace(SurveyPlan(), altitude_m=25.0, static_start_s=15.0, leg_length_m=60.0)
+    return SimConfig(kind="flight", dynamics=dynamics, duration_s=duration_s, seed=seed, plan=plan,
+                     imu_overrides={"gyro.thermal_drift": [2e-4, -2e-4, 3e-4], "gyro.thermal_time_constant_s": 60.0},
+                     **kw)
+
+
+@pytest.fixture(scope="module", params=["coupled", "independent", "drag_wind"])
+def flown(request, tmp_path_factory):
+    root = tmp_path_factory.mktemp(request.param)
+    cfg = dynamics_flight(request.param, seed=1, duration_s=130.0, fps=10.0, texture_px=1024)
+    simulate(cfg, root / "f.mcap")
+    ingest(root / "f.mcap", root / "f")
+    flow = run_flow(root / "f")
+    (root / "noise.yaml").write_text(NOISE_YAML)
+    return request.param, flow, run_fuse(root / "f", root / "noise.yaml")
+
+
+def test_fused_beats_the_gyro_and_the_peers_on_every_dynamics(flown):
+    kind, flow, r = flown
+    est = r["estimators"]
+    total = {k: v["rmse_deg"]["total"] for k, v in est.items()}
+    tilt = {k: v["rmse_deg"]["tilt"] for k, v in est.items()}
+    print(kind, {k: round(v, 2) for k, v in total.items()}, {k: round(v, 2) for k, v in tilt.items()},
+          r["filters"]["fused"]["tilt_updates"], flow["ok"], flow["pairs"])
+    best_peer = min(total[p] for p in ("vqf", "vqf_offline", "imufusion"))
+    assert total["fused"] < total["imu_only"]
+    assert tilt["fused"] <= tilt["imu_only"]
+    assert total["fused"] < 0.5 * best_peer
+    # Measured (seed 1, 130 s at 10 fps): fused 0.47 / 0.48 / 0.52 deg against gyro integration's
+    # 1.33 / 1.05 / 1.42 and the best peer's 1.70 / 1.33 / 1.76; the smoother 0.42 / 0.45 / 0.48.
+    assert total["fused_smoothed"] < total["fused"]
+    assert est["fused"]["nees_inside_95"] >= 0.85 and est["fused_smoothed"]["nees_inside_95"] >= 0.85
+    assert flow["ok"] >= 0.9 * flow["pairs"]
+
+
+def test_the_camera_gives_tilt_updates_and_metrics_count_them(flown):
+    kind, flow, r = flown
+    counts = r["filters"]["fused"]["tilt_updates"]
+    assert set(counts) == {"camera", "accelerometer", "camera_rejected"}
+    assert flow["ground_normals_ok"] > 0 and counts["camera"] > 0
+    assert counts["camera_rejected"] <= 0.1 * max(counts["camera"], 1)

@@ -1,0 +1,78 @@
+"""The ground's normal over a keyframe baseline, on known geometry: a plane, two camera poses."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.so3 import rotvec_to_matrix
+from pipeline.vision.keyframe import KeyframeConfig, keyframe_measurement
+
+K = np.array([[420.0, 0.0, 319.5], [0.0, 420.0, 239.5], [0.0, 0.0, 1.0]])
+DIST = np.zeros(5)
+
+
+def _views(normal_c0, height, R_c1c0, t_c1, n=150, noise_px=0.1, seed=0, bump=None):
+    """Pixels of n points on the plane n.X = height (camera-0 frame) in both views."""
+    rng = np.random.default_rng(seed)
+    px = np.column_stack([rng.uniform(20, 620, n), rng.uniform(20, 460, n)])
+    rays = np.column_stack([(px - K[:2, 2]) / 420.0, np.ones(n)])
+    depth = height / (rays @ normal_c0)
+    X0 = rays * depth[:, None]
+    if bump is not None:
+        X0[: n // 2] *= bump  # half the points off the plane (trees, a roof)
+    X1 = X0 @ R_c1c0.T + t_c1
+    p0 = X0[:, :2] / X0[:, 2:3] * 420.0 + K[:2, 2]
+    p1 = X1[:, :2] / X1[:, 2:3] * 420.0 + K[:2, 2]
+    return p0 + rng.normal(0, noise_px, p0.shape), p1 + rng.normal(0, noise_px, p1.shape)
+
+
+def _rotation_error_deg(Ra, Rb):
+    return float(np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _angle_deg(a, b):
+    return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1.0, 1.0))))
+
+
+def test_the_normal_of_a_tilted_view_is_found_to_its_covariance():
+    # The camera is tilted 4 deg from the plane's normal and moves 5 m at 25 m height (parallax 0.2),
+    # rotating by 3 deg on the way.
+    n0 = rotvec_to_matrix(np.radians([4.0, -2.0, 0.0])) @ np.array([0.0, 0.0, 1.0])
+    R_c1c0 = rotvec_to_matrix(np.radians([1.0, 2.0, 2.0]))
+    errs, sig = [], []
+    for seed in range(20):
+        p0, p1 = _views(n0, 25.0, R_c1c0, np.array([4.0, 3.0, 0.0]), seed=seed)
+        m = keyframe_measurement(p0, p1, K, DIST, R_c1c0.T, R_c1c0 @ n0)
+        assert m.ok and m.rot_ok, m.reason
+        assert abs(m.parallax - 0.2) < 0.01
+        errs.append(_angle_deg(m.normal_c1, R_c1c0 @ n0))
+        sig.append(np.degrees(np.sqrt(np.trace(m.cov_c1) / 2.0)))
+        # The rotation since the keyframe comes with it.
+        assert _rotation_error_deg(m.R_c0c1, R_c1c0.T) < 0.05
+    assert np.median(errs) < 0.1
+    # The covariance is honest (cov_scale covers the correlated errors of real tracks; with the
+    # independent noise here it is conservative, not optimistic).
+    assert np.median(np.array(errs) / np.array(sig)) < 1.2
+
+
+def test_without_parallax_there_is_no_normal_but_still_a_rotation():
+    n0 = np.array([0.0, 0.0, 1.0])
+    R_c1c0 = rotvec_to_matrix(np.radians([0.5, -1.0, 3.0]))
+    p0, p1 = _views(n0, 25.0, R_c1c0, np.zeros(3))
+    m = keyframe_measurement(p0, p1, K, DIST, R_c1c0.T, R_c1c0 @ n0)
+    assert not m.ok and m.reason.startswith("too little parallax")
+    assert m.rot_ok
+    assert _rotation_error_deg(m.R_c0c1, R_c1c0.T) < 0.02
+
+
+def test_a_scene_that_is_not_one_plane_and_a_slope_are_flagged():
+    n0 = np.array([0.0, 0.0, 1.0])
+    R_c1c0 = np.eye(3)
+    p0, p1 = _views(n0, 25.0, R_c1c0, np.array([5.0, 0.0, 0.0]), bump=0.8)
+    m = keyframe_measurement(p0, p1, K, DIST, np.eye(3), n0)
+    assert not m.ok and m.reason.startswith("not one plane"), m.reason
+    # A level-looking camera over a 10-deg slope: the normal is measured well, but it is not the vertical.
+    slope = rotvec_to_matrix(np.radians([10.0, 0.0, 0.0])) @ n0
+    p0, p1 = _views(slope, 25.0, R_c1c0, np.array([5.0, 0.0, 0.0]))
+    m = keyframe_measurement(p0, p1, K, DIST, np.eye(3), n0, KeyframeConfig())
+    assert not m.ok and m.reason.startswith("ground not level"), m.reason
