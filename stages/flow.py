@@ -14,6 +14,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import yaml
 
+from pipeline.calib.static_segments import static_segments
 from pipeline.errors import FlightfuseError
 from pipeline.report.flow_plot import plot_flow_quality
 from pipeline.tables import atomic_path, write_table
@@ -78,9 +79,9 @@ def iter_frames(path: Path, undecodable: list[int], span: tuple[int, int] | None
             yield int(c["t_ns"][i]), img
 
 
-def _measure_span(frames_path: Path, span: tuple[int, int], model, gyro, cfg, tilt):
+def _measure_span(frames_path: Path, span: tuple[int, int], model, gyro, cfg, tilt, still):
     undecodable: list[int] = []
-    return measure_pairs(iter_frames(frames_path, undecodable, span), model, gyro, cfg, None, tilt), undecodable
+    return measure_pairs(iter_frames(frames_path, undecodable, span), model, gyro, cfg, None, tilt, still), undecodable
 
 
 SPAN_FRAMES = 1200  # frames per independently tracked span (60 s at 20 fps)
@@ -117,6 +118,9 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
 
         R_ahrs = ahrs_attitude(t, g, a, GyroNoise(2e-4, 1e-5, 5e-5, 100.0))
         tilt = TiltPrior(GyroAttitude(t, quat_from_matrix(R_ahrs)), np.eye(3), model.R_body_cam)
+    # The motionless segments (as the fuse stage finds them): there the camera does not translate.
+    still = np.array([[t[sg.start], t[sg.stop - 1]] for sg in static_segments(t, g, a, min_duration_s=2.0)],
+                     dtype=np.int64).reshape(-1, 2)
     undecodable: list[int] = []
     cfg = FlowConfig(time_offset=time_offset)
     frames_path = flight / "frames.parquet"
@@ -126,7 +130,8 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
     n_spans = max(1, int(np.ceil((n_frames - 1) / SPAN_FRAMES)))
     workers = min(workers or os.cpu_count() or 1, n_spans)
     if n_spans == 1:
-        res = compute_flow(iter_frames(frames_path, undecodable), model, gyro, cfg, progress=progress, tilt=tilt)
+        res = compute_flow(iter_frames(frames_path, undecodable), model, gyro, cfg, progress=progress, tilt=tilt,
+                           still=still)
     else:
         # Spans of the frame sequence measured concurrently in threads: OpenCV releases the GIL in
         # decoding, tracking and fitting (1.4x on 2 cores on the demo flight; spawned processes were
@@ -135,7 +140,7 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
         bounds = np.minimum(np.arange(n_spans + 1) * SPAN_FRAMES, n_frames - 1)
         spans = [(int(bounds[k]), int(bounds[k + 1])) for k in range(n_spans)]
         with ThreadPoolExecutor(workers) as pool:
-            parts = list(pool.map(lambda sp: _measure_span(frames_path, sp, model, gyro, cfg, tilt), spans))
+            parts = list(pool.map(lambda sp: _measure_span(frames_path, sp, model, gyro, cfg, tilt, still), spans))
         undecodable = [t for part in parts for t in part[1]]
         res = finish_flow([r for part in parts for r in part[0]], model, gyro, cfg)
     if res.t0_ns.size == 0:

@@ -123,6 +123,16 @@ def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None
             alignment["not_applied_because"] = "the accelerometer at rest disagrees with the aligned truth"
     q0 = q_truth[0] if truth is not None else None
     est, init, info = estimate_all(t, g, a, noise, flow, q0, accel_noise_density=model.accel_white, segs=segs)
+    updates = info.pop("fused_updates", None)
+    if updates is not None:
+        # Where the fused filter's updates came from, per sample with any (the report plots them).
+        k = np.nonzero(updates)[0]
+        write_table(pa.table({"t_ns": t[k], "accelerometer_tilt": (updates[k] & 1) > 0, "camera_tilt": (updates[k] & 2) > 0,
+                              "zero_rate": (updates[k] & 4) > 0, "flow": (updates[k] & 8) > 0}),
+                    out / "updates.parquet", {"t_ns": "ns"},
+                    metadata={"estimator": "fused", "meaning": "true where the sample carries an update from that source"})
+    else:
+        (out / "updates.parquet").unlink(missing_ok=True)
     if (flight / PX4_ATTITUDE).exists():
         est["px4_ekf2"] = (px4_estimate(pq.read_table(flight / PX4_ATTITUDE).to_pandas(), t), np.full((t.size, 3), np.nan),
                            None, None)

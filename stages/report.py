@@ -14,7 +14,7 @@ import pyarrow.parquet as pq
 from pipeline.errors import FlightfuseError
 from pipeline.estimation.fuse import ESTIMATORS
 from pipeline.report.exports import write_attitude_mcap, write_tum
-from pipeline.report.flight_plots import plot_attitude, plot_batch_rmse, plot_bias, plot_errors
+from pipeline.report.flight_plots import plot_attitude, plot_batch_rmse, plot_bias, plot_errors, plot_tilt_updates
 from pipeline.report.html import batch_report, flight_report
 from pipeline.tables import atomic_path, write_json, write_table
 from stages.common import (file_digest, flight_logs, flight_key, is_current, load_params, prune, run_flights, run_stage,
@@ -55,6 +55,10 @@ def run_report(flight: Path, out_dir: Path | None = None, flow_dir: Path | None 
         images.append(("Error over time with the filters' 3-sigma bounds",
                        _png(out / "error.png", lambda p: plot_errors(att, truth, p, title=f"Attitude error: {name}"))))
     images.append(("Gyro bias estimates", _png(out / "bias.png", lambda p: plot_bias(att, p, title=f"Gyro bias: {name}"))))
+    if (fuse_dir / "updates.parquet").exists():
+        upd = pq.read_table(fuse_dir / "updates.parquet").to_pandas()
+        images.append(("Where the fused tilt came from: camera (ground normal) and accelerometer updates",
+                       _png(out / "updates.png", lambda p: plot_tilt_updates(upd, p, title=f"Fused filter updates: {name}"))))
     if (flow_dir / "flow_quality.png").exists():
         images.append(("Optical-flow quality", flow_dir / "flow_quality.png"))
     if calib_dir is not None and (Path(calib_dir) / "allan.png").exists():

@@ -211,6 +211,74 @@ def ahrs_attitude(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, noise: 
     return run_filter(t_ns, gyro, accel, su.init.R0, su.init.bias, su.P0, su.noise, cfg, None, su.still).R
 
 
+@dataclass(frozen=True)
+class GyroScale:
+    """Gyro scale-factor errors per axis from the flow (gyro = (1 + scale) * true rate)."""
+
+    scale: np.ndarray  # (3,)
+    sigma: np.ndarray  # (3,) 1-sigma
+    pairs: int  # flow pairs with rotation enough to inform it
+    applied: np.ndarray  # (3,) bool: significant and plausible, so corrected
+
+
+SCALE_MIN_ROTATION_RAD = np.radians(1.0)  # pairs turning less say more about the bias than the scale
+SCALE_MAX = 0.03  # a consumer MEMS gyro's scale error is ~0.5 %; beyond 3 % the fit is not believed
+SCALE_MAX_SIGMA = 1e-3
+
+
+def gyro_scale_from_flow(t_ns: np.ndarray, gyro: np.ndarray, bias: np.ndarray, flow: dict | None) -> GyroScale | None:
+    """Least-squares scale factor of each gyro axis from the flow pairs that turn fast.
+
+    The filter has no scale-factor state, and a scale error of 0.5 % costs 1.8 deg of heading in one
+    full turn that no later measurement gives back (the heading has no absolute reference). The
+    flow measures the rotation itself, to ~0.005 deg a pair, so over the pairs that turn by more
+    than SCALE_MIN_ROTATION_RAD the model
+
+        r_gyro_j = (I + diag(s)) r_flow_j + b_err dt_j + noise,   r_gyro = integral of (w - b0),
+
+    is linear in (s, b_err) and solved by weighted least squares (weights from the flow's
+    covariance), per axis. A scale is applied only where it is significant (> 3 sigma), sigma is
+    below SCALE_MAX_SIGMA and |s| below SCALE_MAX; the rest stays 0."""
+    if flow is None or len(flow["t0_ns"]) == 0:
+        return None
+    ok = np.asarray(flow["ok"], bool)
+    r_flow = np.asarray(flow["rotvec"])[ok]
+    t0, t1 = np.asarray(flow["t0_ns"])[ok], np.asarray(flow["t1_ns"])[ok]
+    inside = (t0 >= t_ns[0]) & (t1 <= t_ns[-1])
+    fast = inside & (np.linalg.norm(r_flow, axis=1) > SCALE_MIN_ROTATION_RAD)
+    if fast.sum() < 20:
+        return GyroScale(np.zeros(3), np.full(3, np.inf), int(fast.sum()), np.zeros(3, bool))
+    # The gyro's rotation over each pair: the integral of (w - b0), trapezoid on a cumulative sum
+    # (over 50 ms the rotation's axis barely moves, so the rotation vector is this integral).
+    w = gyro - bias
+    dt = np.diff(t_ns) * 1e-9
+    cum = np.concatenate([np.zeros((1, 3)), np.cumsum(0.5 * (w[1:] + w[:-1]) * dt[:, None], axis=0)])
+    tt = (t_ns - t_ns[0]).astype(np.float64)
+
+    def integral(t):
+        x = (t - t_ns[0]).astype(np.float64)
+        return np.column_stack([np.interp(x, tt, cum[:, i]) for i in range(3)])
+
+    r_gyro = integral(t1[fast]) - integral(t0[fast])
+    rf = r_flow[fast]
+    dur = (t1[fast] - t0[fast]) * 1e-9
+    var = np.asarray(flow["cov"])[ok][fast][:, [0, 1, 2], [0, 1, 2]] + (np.radians(0.005) ** 2)
+    scale, sigma = np.zeros(3), np.full(3, np.inf)
+    for i in range(3):
+        A = np.column_stack([rf[:, i], dur])
+        y = r_gyro[:, i] - rf[:, i]
+        wgt = 1.0 / var[:, i]
+        ATA = A.T @ (A * wgt[:, None])
+        if np.linalg.cond(ATA) > 1e12:
+            continue
+        x = np.linalg.solve(ATA, A.T @ (y * wgt))
+        res = y - A @ x
+        s2 = max(float(np.sum(wgt * res**2)) / max(len(y) - 2, 1), 1.0)  # never more confident than the flow
+        scale[i], sigma[i] = x[0], float(np.sqrt(np.linalg.inv(ATA)[0, 0] * s2))
+    applied = (np.abs(scale) > 3.0 * sigma) & (sigma < SCALE_MAX_SIGMA) & (np.abs(scale) < SCALE_MAX)
+    return GyroScale(scale, sigma, int(fast.sum()), applied)
+
+
 def _entry(res) -> tuple:
     sig = np.sqrt(np.maximum(np.stack([res.P[:, 0, 0], res.P[:, 1, 1], res.P[:, 2, 2]], axis=1), 0.0))
     return quat_from_matrix(res.R), res.bias, sig, res.P[:, 0:3, 0:3]
@@ -245,8 +313,14 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
         info["ahrs_smoothed"] = {"method": "Rauch-Tung-Striebel over the forward filter's update epochs"}
     if flow is not None:
         cfg = FilterConfig(use_flow=True)
-        res = run_filter(t_ns, gyro, accel, init.R0, init.bias, P0, noise, cfg, flow, still)
+        gs = gyro_scale_from_flow(t_ns, gyro, init.bias, flow)
+        gyro_f = gyro
+        if gs is not None and gs.applied.any():
+            # The flow-informed filters see the gyro with its scale error removed.
+            gyro_f = gyro / (1.0 + np.where(gs.applied, gs.scale, 0.0))
+        res = run_filter(t_ns, gyro_f, accel, init.R0, init.bias, P0, noise, cfg, flow, still)
         out["fused"] = _entry(res)
+        info["fused_updates"] = res.updates  # per sample, bit flags (FilterOutput.updates); not JSON
         info["fused"] = {"flow_used": res.flow_used, "flow_rejected": res.flow_rejected, "accel_used": res.accel_used,
                          "zero_rate_used": res.zero_rate_used,
                          "tilt_updates": {"camera": res.camera_tilt_used, "accelerometer": res.accel_used,
@@ -255,8 +329,12 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                                               "flow": round(res.flow_noise_scale, 3)},
                          "max_noise_scale": {"accel": round(res.accel_noise_scale_max, 3),
                                              "flow": round(res.flow_noise_scale_max, 3)}}
-        R_end, b_end, P_end, source = final_prior(t_ns, gyro, accel, res, noise, su.segs)
-        bwd = run_backward(t_ns, gyro, accel, R_end, b_end, P_end, noise, cfg, flow, still)
+        if gs is not None:
+            info["fused"]["gyro_scale_from_flow"] = {
+                "scale": [round(float(v), 6) for v in gs.scale], "sigma": [round(float(v), 6) for v in gs.sigma],
+                "pairs": gs.pairs, "applied": [bool(v) for v in gs.applied]}
+        R_end, b_end, P_end, source = final_prior(t_ns, gyro_f, accel, res, noise, su.segs)
+        bwd = run_backward(t_ns, gyro_f, accel, R_end, b_end, P_end, noise, cfg, flow, still)
         out["fused_smoothed"] = _entry(combine_two_filters(res, bwd, cfg.accel_tilt_floor_rad))
         info["fused_smoothed"] = {"backward_prior": source, "flow_used_backward": bwd.flow_used,
                                   "flow_rejected_backward": bwd.flow_rejected, "accel_used_backward": bwd.accel_used,

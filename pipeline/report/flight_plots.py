@@ -148,3 +148,23 @@ def plot_batch_rmse(summary: pd.DataFrame, path, title: str = "") -> None:
     ax.grid(alpha=0.3, axis="y")
     ax.legend(fontsize=8)
     _finish(plt, fig, path, title or "Attitude error by flight and estimator")
+
+
+def plot_tilt_updates(updates: pd.DataFrame, path, title: str = "") -> None:
+    """Where the fused filter's tilt came from: updates per second from the camera (the ground's
+    normal) and from the accelerometer (gravity), and the flow pairs and zero-rate updates beside."""
+    plt = _plt()
+    t0 = int(updates["t_ns"].min()) if len(updates) else 0
+    t = _seconds(updates["t_ns"], t0)
+    edges = np.arange(0.0, (float(t.max()) if len(t) else 0.0) + 1.0, 1.0)
+    fig, axes = plt.subplots(2, 1, figsize=(10, 5.5), sharex=True)
+    for ax, cols in zip(axes, (("camera_tilt", "accelerometer_tilt"), ("flow", "zero_rate"))):
+        for col, color in zip(cols, ("tab:red", "tab:blue")):
+            counts, _ = np.histogram(t[updates[col].to_numpy()], bins=edges) if len(edges) > 1 else (np.zeros(0), None)
+            ax.step(edges[:-1], counts, where="post", color=color, lw=1.0,
+                    label=f"{col.replace('_', ' ')} ({int(updates[col].sum())})")
+        ax.set_ylabel("updates per second")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize=8)
+    axes[-1].set_xlabel("time [s]")
+    _finish(plt, fig, path, title or "Sources of the fused filter's updates")

@@ -111,22 +111,24 @@ def gain_matched(prev: np.ndarray, cur: np.ndarray) -> np.ndarray:
 
 def compute_flow(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, gyro: GyroAttitude | None,
                  config: FlowConfig | None = None, progress: Callable[[int], None] | None = None,
-                 tilt: TiltPrior | None = None) -> FlowResult:
+                 tilt: TiltPrior | None = None, still: np.ndarray | None = None) -> FlowResult:
     """Rotation measurements between consecutive frames ``(t_cam_ns, grey image)``.
 
     ``tilt`` (optional) supplies the ground's normal in the camera frame as a prior for the planar fit.
     """
     cfg = config or FlowConfig()
-    return finish_flow(measure_pairs(frames, model, gyro, cfg, progress, tilt), model, gyro, cfg)
+    return finish_flow(measure_pairs(frames, model, gyro, cfg, progress, tilt, still), model, gyro, cfg)
 
 
 def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, gyro: GyroAttitude | None,
                   cfg: FlowConfig, progress: Callable[[int], None] | None = None,
-                  tilt: TiltPrior | None = None) -> list[tuple[int, int, object]]:
+                  tilt: TiltPrior | None = None, still: np.ndarray | None = None) -> list[tuple[int, int, object]]:
     """The per-frame work (tracking and one rotation fit per consecutive pair): ``(t0_cam, t1_cam, fit)``.
 
     Independent spans of a frame sequence can be measured in parallel and their lists concatenated
-    (the tracks restart at each span's first frame); :func:`finish_flow` then needs them all."""
+    (the tracks restart at each span's first frame); :func:`finish_flow` then needs them all.
+    ``still``: motionless intervals on the IMU clock (m, 2) [ns]; a pair inside one is fitted as a
+    pure rotation."""
     tracker = KltTracker(cfg.tracker)
     shift0 = model.timeshift_s if cfg.time_offset in ("auto", "camchain") else float(cfg.time_offset)
     R_bc = model.R_body_cam
@@ -154,9 +156,11 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
         step = tracker.step(img_m, predict)
         if step is not None:
             n_prior = tilt.ground_normal_cam(prev_t + int(round(shift0 * 1e9))) if tilt is not None else None
+            shift = int(round(shift0 * 1e9))
+            motionless = still is not None and _inside(still, prev_t + shift, t_cam + shift)
             fr = rotation_from_flow(step.prev, step.cur, model.K, model.dist, prior_c, u_prev=u_prev,
                                     normal_prior=n_prior, normal_sigma_rad=np.radians(cfg.normal_sigma_deg),
-                                    try_essential=essential_wait == 0)
+                                    try_essential=essential_wait == 0, motionless=motionless)
             # The fallback costs ~10 ms; where it did not beat the plane, wait before trying again.
             if essential_wait:
                 essential_wait -= 1
@@ -181,6 +185,12 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
         if progress:
             progress(i)
     return rows
+
+
+def _inside(intervals: np.ndarray, t0: int, t1: int) -> bool:
+    """Whether [t0, t1] lies inside one of the sorted, disjoint ``intervals`` (m, 2)."""
+    i = int(np.searchsorted(intervals[:, 0], t0, side="right")) - 1
+    return i >= 0 and t1 <= intervals[i, 1]
 
 
 def _keyframe_pair(key, t_cam: int, cur: np.ndarray, a: np.ndarray, model: CameraModel,
