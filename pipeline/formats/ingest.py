@@ -8,6 +8,7 @@ Outputs (all written under temporary names and moved into place only when everyt
 from __future__ import annotations
 
 import hashlib
+import json
 import heapq
 import os
 import shutil
@@ -28,9 +29,9 @@ from pipeline.formats.decode import (IMU_FIELDS, compressed_kind, decode_header_
 from pipeline.formats.open_log import open_log
 from pipeline.formats.summary import detect_format
 from pipeline.formats.records import Connection
-from pipeline.formats.timeline import choose_clocks, clean_series
+from pipeline.formats.timeline import StreamingCleaner, choose_clocks, clean_series
 from pipeline.formats.tftree import StaticTfTree
-from pipeline.tables import IMU_UNITS, TRUTH_UNITS, with_units, write_json, write_table, write_yaml
+from pipeline.tables import IMU_UNITS, TRUTH_UNITS, atomic_path, with_units, write_json, write_table, write_yaml
 
 TRUTH_TYPES = (m.POSE_STAMPED, "geometry_msgs/msg/PoseWithCovarianceStamped", "geometry_msgs/msg/TransformStamped",
                "nav_msgs/msg/Odometry")
@@ -99,6 +100,67 @@ class _Series:
         if not self.stamps:
             return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, width))
         return np.concatenate(self.stamps), np.concatenate(self.logs), np.concatenate(self.values)
+
+
+class _SpillSeries:
+    """The IMU series as it is read, spilled to a raw file (one 64-byte record a sample), never all
+    in memory: a 24-h log at 400 Hz is 35 M samples. The first chunks stay in memory as well, for the
+    clock decision (``stamps`` / ``logs`` as :class:`_Series` has them)."""
+
+    RECORD = np.dtype([("stamp", "<i8"), ("log", "<i8"), ("v", "<f8", (6,))])
+    HEAD = 5000
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.fh = open(path, "wb")
+        self.n = 0
+        self.stamps: list = []
+        self.logs: list = []
+
+    def append(self, st: np.ndarray, lg: np.ndarray, vals: np.ndarray) -> None:
+        rec = np.empty(st.size, self.RECORD)
+        rec["stamp"], rec["log"], rec["v"] = st, lg, vals
+        self.fh.write(rec.tobytes())
+        if self.n < self.HEAD:
+            self.stamps.append(np.asarray(st)), self.logs.append(np.asarray(lg))
+        self.n += st.size
+
+    def blocks(self, rows: int = 1 << 18):
+        """(stamps, logs, values) in recorded order, ``rows`` at a time."""
+        self.fh.flush()
+        with open(self.path, "rb") as fh:
+            while True:
+                rec = np.fromfile(fh, self.RECORD, count=rows)
+                if rec.size == 0:
+                    return
+                yield rec["stamp"], rec["log"], rec["v"]
+
+    def close(self) -> None:
+        self.fh.close()
+        self.path.unlink(missing_ok=True)
+
+
+def _write_imu(series: _SpillSeries, clock: tuple, path: Path, metadata: dict) -> tuple[dict, np.ndarray]:
+    """imu.parquet from the spilled series, block by block (StreamingCleaner), one row group per
+    block, through a temporary name. Returns the series' statistics and an every-k-th-sample subset
+    of the values (at most ~1 M rows) for the unit check."""
+    cleaner = StreamingCleaner(clock)
+    for st, lg, _ in series.blocks():
+        cleaner.scan(st, lg)
+    schema = with_units(pa.schema([("t_ns", pa.int64())] + [(n, pa.float64()) for n in IMU_FIELDS]), IMU_UNITS)
+    schema = schema.with_metadata({**(schema.metadata or {}), b"flightfuse": json.dumps(metadata, sort_keys=True).encode()})
+    every = max(series.n // 1_000_000, 1)
+    sample: list[np.ndarray] = []
+    seen = 0
+    with atomic_path(path) as tmp:
+        with pq.ParquetWriter(tmp, schema, compression="zstd", compression_level=1) as writer:
+            for t, v in cleaner.clean(series.blocks()):
+                cols = [pa.array(t, pa.int64())] + [pa.array(np.ascontiguousarray(v[:, i])) for i in range(6)]
+                writer.write_table(pa.Table.from_arrays(cols, schema=schema))
+                first = (-seen) % every
+                sample.append(v[first::every].copy())  # a copy: a view would keep every block alive
+                seen += t.size
+    return cleaner.stats(), (np.concatenate(sample) if sample else np.zeros((0, 6)))
 
 
 class _FrameSink:
@@ -235,7 +297,15 @@ def ingest(log: str | Path, out_dir: str | Path, imu_topic: str | None = None, c
 
 
 def _ingest_into(scanner, log: Path, tmp: Path, imu_topic, camera_topic, truth_topic, camchain, progress, warn) -> dict:
-    imu = _Series()
+    imu = _SpillSeries(tmp / ".imu.spill")
+    try:
+        return _ingest_series(scanner, log, tmp, imu, imu_topic, camera_topic, truth_topic, camchain, progress, warn)
+    finally:
+        imu.close()
+
+
+def _ingest_series(scanner, log: Path, tmp: Path, imu: _SpillSeries, imu_topic, camera_topic, truth_topic, camchain,
+                   progress, warn) -> dict:
     truth = _Series()
     frames = _FrameSink(tmp / "frames.parquet")
     counts: dict[int, int] = {}
@@ -273,7 +343,7 @@ def _ingest_into(scanner, log: Path, tmp: Path, imu_topic, camera_topic, truth_t
             sel = batch.select(batch.conn == cid)
             if conn.id == choice.imu.id:
                 st, lg, vals, bad = decode_header_f64(sel, conn, IMU_FIELDS)
-                imu.stamps.append(st), imu.logs.append(lg), imu.values.append(vals)
+                imu.append(st, lg, vals)
                 if bad:
                     undecodable[conn.topic] = undecodable.get(conn.topic, 0) + bad
             elif choice.camera is not None and conn.id == choice.camera.id:
@@ -300,7 +370,7 @@ def _ingest_into(scanner, log: Path, tmp: Path, imu_topic, camera_topic, truth_t
         if camera_clock is None and choice.camera is not None and frames.pending:
             # Frames stream to disk, so their clock is chosen early, from the first frames and what
             # the other topics show by then (held frames are capped to bound memory).
-            n_imu = sum(len(x) for x in imu.stamps)
+            n_imu = imu.n
             n_truth = sum(len(x) for x in truth.stamps)
             if len(frames.pending) >= 200 or (len(frames.pending) >= 20 and n_imu >= 2000
                                               and (choice.truth is None or n_truth >= 20)):
@@ -352,14 +422,11 @@ def _ingest_into(scanner, log: Path, tmp: Path, imu_topic, camera_topic, truth_t
                  + (f", {rep.recovered_from_partial_chunk} messages recovered from a partly written chunk"
                     if rep.recovered_from_partial_chunk else ""))
 
-    # IMU table.
-    st, lg, vals = imu.arrays(6)
-    if st.size == 0:
+    # IMU table, streamed from the spill.
+    if imu.n == 0:
         raise LogFormatError(f"{log}: the IMU topic {choice.imu.topic} has no decodable message")
-    t_imu, vals, imu_stats = clean_series(st, lg, vals, clocks["imu"])
-    imu_table = pa.table({"t_ns": t_imu, **{name: vals[:, i] for i, name in enumerate(IMU_FIELDS)}})
-    write_table(imu_table, tmp / "imu.parquet", IMU_UNITS,
-                metadata={"topic": choice.imu.topic, "frame": "body FLU (as recorded)", "clock": clocks["imu"][0]})
+    imu_stats, vals = _write_imu(imu, clocks["imu"], tmp / "imu.parquet",
+                                 {"topic": choice.imu.topic, "frame": "body FLU (as recorded)", "clock": clocks["imu"][0]})
     unit_warnings = _unit_sanity(vals)
 
     # Frames.

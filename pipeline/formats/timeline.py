@@ -83,3 +83,112 @@ def clean_series(stamps: np.ndarray, logs: np.ndarray, values: np.ndarray,
         })
     stats["span_ns"] = [int(t[0]), int(t[-1])] if t.size else None
     return t, values, stats
+
+
+class StreamingCleaner:
+    """:func:`clean_series` over a series too long for memory, block by block, with the same result.
+
+    Pass 1 (:meth:`scan`, every block in recorded order) counts what :func:`clean_series` counts and
+    keeps per block the smallest time; pass 2 (:meth:`clean`, the blocks again) sorts each block with
+    the rows carried over from the previous ones and emits every row earlier than the smallest time
+    of all later blocks, so a row is emitted only when nothing still to come can precede it. With a
+    log recorded in order the carry is a few rows; messages that arrive late (a recorder's buffer)
+    stay in it only until the block they belong to has passed. Duplicates (equal times) are dropped
+    across block boundaries too. The nominal interval is the median of the per-block medians (the
+    exact global median would need every interval at once); gaps, dropped samples and the jitter are
+    counted against it in pass 2.
+    """
+
+    def __init__(self, clock: tuple[str, int, str]) -> None:
+        self.clock = clock
+        self.block_min: list[int] = []
+        self.block_dt_median: list[float] = []
+        self.zero = 0
+        self.out_of_order = 0
+        self.count_in = 0
+        self._last_in: int | None = None
+        self._sufmin: np.ndarray | None = None
+
+    def times(self, stamps: np.ndarray, logs: np.ndarray) -> np.ndarray:
+        stamps = np.asarray(stamps, dtype=np.int64)
+        logs = np.asarray(logs, dtype=np.int64)
+        if self.clock[0] == "header":
+            return np.where(stamps == 0, logs + self.clock[1], stamps)
+        return logs.copy()
+
+    def scan(self, stamps: np.ndarray, logs: np.ndarray) -> None:
+        t = self.times(stamps, logs)
+        if t.size == 0:
+            self.block_min.append(np.iinfo(np.int64).max)
+            return
+        self.zero += int(np.count_nonzero(np.asarray(stamps) == 0))
+        self.out_of_order += int(np.count_nonzero(np.diff(t) < 0))
+        if self._last_in is not None and t[0] < self._last_in:
+            self.out_of_order += 1
+        self._last_in = int(t[-1])
+        self.count_in += t.size
+        self.block_min.append(int(t.min()))
+        if t.size > 1:
+            self.block_dt_median.append(float(np.median(np.diff(np.sort(t)))))
+
+    def clean(self, blocks):
+        """Yield (t, values) in time order, duplicates removed; ``blocks`` in the order scanned."""
+        mins = np.asarray(self.block_min, dtype=np.int64)
+        # Smallest time of every later block (int64 max after the last).
+        suf = np.full(mins.size, np.iinfo(np.int64).max, dtype=np.int64)
+        if mins.size > 1:
+            suf[:-1] = np.minimum.accumulate(mins[::-1])[::-1][1:]
+        self.nominal = float(np.median(self.block_dt_median)) if self.block_dt_median else 0.0
+        self.duplicates = 0
+        self.count = 0
+        self.gaps = 0
+        self.dropped = 0
+        self.largest_gap = 0
+        jit_n, jit_s, jit_s2 = 0, 0.0, 0.0
+        self.first_t = self.last_t = None
+        carry_t = np.zeros(0, np.int64)
+        carry_v = None
+        for k, (stamps, logs, values) in enumerate(blocks):
+            t = self.times(stamps, logs)
+            v = np.asarray(values)
+            if carry_v is not None and carry_t.size:
+                t = np.concatenate([carry_t, t])
+                v = np.concatenate([carry_v, v])
+            order = np.argsort(t, kind="stable")
+            t, v = t[order], v[order]
+            emit = t < suf[k]
+            carry_t, carry_v = t[~emit], v[~emit]
+            t, v = t[emit], v[emit]
+            if t.size == 0:
+                continue
+            dup = np.zeros(t.size, dtype=bool)
+            dup[1:] = t[1:] == t[:-1]
+            if self.last_t is not None:
+                dup[0] = t[0] == self.last_t
+            self.duplicates += int(dup.sum())
+            t, v = t[~dup], v[~dup]
+            if t.size == 0:
+                continue
+            dt = np.diff(t) if self.last_t is None else np.diff(np.concatenate([[self.last_t], t]))
+            if dt.size and self.nominal > 0:
+                gap = dt > 1.5 * self.nominal
+                self.gaps += int(gap.sum())
+                self.dropped += int(np.sum(np.round(dt[gap] / self.nominal) - 1)) if gap.any() else 0
+                self.largest_gap = max(self.largest_gap, int(dt.max()))
+                ok = dt[~gap].astype(np.float64)
+                jit_n, jit_s, jit_s2 = jit_n + ok.size, jit_s + ok.sum(), jit_s2 + (ok * ok).sum()
+            self.first_t = int(t[0]) if self.first_t is None else self.first_t
+            self.last_t = int(t[-1])
+            self.count += t.size
+            yield t, v
+        self.jitter = float(np.sqrt(max(jit_s2 / jit_n - (jit_s / jit_n) ** 2, 0.0))) if jit_n else 0.0
+
+    def stats(self) -> dict:
+        """The same fields as :func:`clean_series`'s (after :meth:`clean` has been consumed)."""
+        stats: dict = {"count": self.count, "out_of_order": self.out_of_order, "duplicates": self.duplicates,
+                       "zero_stamps": self.zero}
+        if self.count > 1:
+            stats.update({"rate_hz": 1e9 / self.nominal, "gaps": self.gaps, "dropped": self.dropped,
+                          "largest_gap_s": float(self.largest_gap * 1e-9), "jitter_std_ns": self.jitter})
+        stats["span_ns"] = [self.first_t, self.last_t] if self.count else None
+        return stats
