@@ -12,10 +12,11 @@ import shutil
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.calib.calibrate import calibrate
+from pipeline.calib.calibrate import calibrate_columns
 from pipeline.calib.outputs import ALLAN_UNITS, allan_table, imu_noise_doc, kalibr_doc
 from pipeline.errors import FlightfuseError
 from pipeline.report.allan_plot import plot_allan
@@ -23,19 +24,38 @@ from pipeline.tables import write_table, write_yaml
 from stages.common import file_digest, flight_key, is_current, load_params, run_stage, write_key
 
 
-def load_imu(flight_dir: Path):
+class ParquetColumns:
+    """imu.parquet as a column source for calibrate_columns: one column read at a time, row group by
+    row group into one preallocated array (reading a whole table would hold all of it, twice)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.n = pq.ParquetFile(path).metadata.num_rows
+
+    def _read(self, name: str, dtype) -> np.ndarray:
+        out = np.empty(self.n, dtype=dtype)
+        pf = pq.ParquetFile(self.path, pre_buffer=False)
+        i = 0
+        for batch in pf.iter_batches(batch_size=1 << 20, columns=[name]):
+            a = batch.column(0).to_numpy(zero_copy_only=False)
+            out[i: i + a.size] = a
+            i += a.size
+        return out
+
+    def times(self) -> np.ndarray:
+        return self._read("t_ns", np.int64)
+
+    def column(self, name: str) -> np.ndarray:
+        return self._read(name, np.float64)
+
+
+def load_imu(flight_dir: Path) -> tuple[ParquetColumns, dict]:
     path = flight_dir / "imu.parquet"
     if not path.exists():
         raise FlightfuseError(f"{flight_dir}: no imu.parquet (run flightfuse ingest first, or pass a log)")
-    t = pq.read_table(path)
     meta_path = flight_dir / "meta.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
-    cols = {n: t.column(n).to_numpy() for n in t.column_names}
-    import numpy as np
-
-    gyro = np.stack([cols["gyro_x"], cols["gyro_y"], cols["gyro_z"]], axis=1)
-    accel = np.stack([cols["accel_x"], cols["accel_y"], cols["accel_z"]], axis=1)
-    return cols["t_ns"], gyro, accel, meta
+    return ParquetColumns(path), meta
 
 
 def run_allan(source: Path, out_dir: Path, taus: int = 100, min_segment_s: float = 10.0,
@@ -52,8 +72,8 @@ def run_allan(source: Path, out_dir: Path, taus: int = 100, min_segment_s: float
             flight = tmp_ingest / "flight"
         else:
             flight = source
-        t_ns, gyro, accel, meta = load_imu(flight)
-        res = calibrate(t_ns, gyro, accel, taus_count=taus, min_segment_s=min_segment_s, min_static_s=min_static_s)
+        columns, meta = load_imu(flight)
+        res = calibrate_columns(columns, taus_count=taus, min_segment_s=min_segment_s, min_static_s=min_static_s)
         src = {"input": str(source), "log": meta.get("source", {}).get("path"),
                "sha256": meta.get("source", {}).get("sha256"), "imu_topic": meta.get("imu", {}).get("topic")}
         noise = imu_noise_doc(res, src)

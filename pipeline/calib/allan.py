@@ -112,6 +112,47 @@ def allan_deviation(segments: list[np.ndarray], rate_hz: float, m: np.ndarray | 
     return AllanResult(tau=tau, m=m, adev=adev, n=counts, n_samples=int(sum(s.shape[0] for s in segments)))
 
 
+@numba.njit(cache=True)
+def _integrate_into(y, mean, tau0, x):
+    """x[0] = 0, x[i + 1] = tau0 * sum_{j <= i} (y[j] - mean): integrate_rate for one column, written
+    into ``x`` (the same sequential sum as numpy's cumsum, without a de-meaned copy of ``y``)."""
+    s = 0.0
+    x[0] = 0.0
+    for i in range(y.shape[0]):
+        s += y[i] - mean
+        x[i + 1] = s
+    for i in range(1, x.shape[0]):
+        x[i] *= tau0
+
+
+def column_sums(pieces: list[np.ndarray], tau0: float, m_sets: list[np.ndarray],
+                remove_mean: bool = True) -> list[tuple[np.ndarray, np.ndarray]]:
+    """For one column given as uniformly sampled pieces (1-D), the second-difference sums and term
+    counts of each set of averaging factors: what :func:`allan_deviation` pools, computed with one
+    integral per piece shared by every set, and only that integral in memory beside the data (a
+    column of a 24-h log at 400 Hz is 280 MB; all six columns and their integrals would be 3.3 GB)."""
+    out = [(np.zeros(m.size), np.zeros(m.size, dtype=np.int64)) for m in m_sets]
+    for y in pieces:
+        y = np.ascontiguousarray(y, dtype=np.float64)
+        x = np.empty(y.size + 1)
+        _integrate_into(y, float(y.mean()) if remove_mean else 0.0, tau0, x)
+        xt = x.reshape(1, -1)
+        for (sums, counts), m in zip(out, m_sets):
+            sums += _second_difference_sums(xt, np.asarray(m, dtype=np.int64))[:, 0]
+            counts += np.maximum(x.size - 2 * m, 0)
+        del x, xt
+    return out
+
+
+def allan_from_sums(m: np.ndarray, sums: np.ndarray, counts: np.ndarray, tau0: float, n_samples: int) -> AllanResult:
+    """The :class:`AllanResult` of pooled sums (t, k) and counts (t,) (the end of :func:`allan_deviation`)."""
+    keep = counts > 0
+    m, sums, counts = np.asarray(m)[keep], sums[keep], counts[keep]
+    tau = m * tau0
+    adev = np.sqrt(sums / (2.0 * counts[:, None])) / tau[:, None]
+    return AllanResult(tau=tau, m=m, adev=adev, n=counts, n_samples=int(n_samples))
+
+
 def noise_alpha_from_slope(tau: np.ndarray, adev: np.ndarray) -> np.ndarray:
     """Power-law noise exponent alpha at each tau from the local log-log slope mu of AVAR:
     alpha = -mu - 1 (white PM 2, white FM 0, flicker FM -1, random-walk FM -2), rounded and clipped."""

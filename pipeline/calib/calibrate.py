@@ -12,9 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.calib.allan import AllanResult, allan_deviation, with_confidence
+from pipeline.calib.allan import AllanResult, allan_from_sums, column_sums, log_spaced_m, with_confidence
 from pipeline.calib.noise_fit import NoiseFit, noise_terms
-from pipeline.calib.static_segments import Segment, static_segments
+from pipeline.calib.static_segments import Segment, WindowStats, gap_windows, segments_from_windows, window_mean_var, window_size
 from pipeline.errors import FlightfuseError
 
 SENSORS = ("gyro", "accel")
@@ -66,36 +66,165 @@ def uniform_pieces(t_ns: np.ndarray, values: np.ndarray, seg: Segment, dt_ns: fl
     return pieces, filled, int(breaks.size)
 
 
+COLUMNS = ("gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z")
+
+
+class ArrayColumns:
+    """An IMU record in memory as a column source for :func:`calibrate_columns`."""
+
+    def __init__(self, t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray) -> None:
+        self.t_ns = np.asarray(t_ns, dtype=np.int64)
+        self.values = {name: (gyro if name.startswith("gyro") else accel)[:, "xyz".index(name[-1])]
+                       for name in COLUMNS}
+
+    def times(self) -> np.ndarray:
+        return self.t_ns
+
+    def column(self, name: str) -> np.ndarray:
+        return np.array(self.values[name], dtype=np.float64)  # a fresh copy: the caller may modify it
+
+
 def calibrate(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, taus_count: int = 100,
               min_segment_s: float = 10.0, min_static_s: float = 60.0, max_fill_samples: int = 5) -> CalibrationResult:
-    t_ns = np.asarray(t_ns, dtype=np.int64)
-    gyro = np.asarray(gyro, dtype=np.float64)
-    accel = np.asarray(accel, dtype=np.float64)
+    """Calibration of an IMU record in memory (see :func:`calibrate_columns`)."""
+    return calibrate_columns(ArrayColumns(t_ns, np.asarray(gyro, dtype=np.float64), np.asarray(accel, dtype=np.float64)),
+                             taus_count, min_segment_s, min_static_s, max_fill_samples)
+
+
+def _interval_stats(t_ns: np.ndarray, chunk: int = 1 << 22) -> tuple[float, float]:
+    """The median sample interval [ns] (exact: intervals are integers, counted per value) and the
+    jitter, the std of the intervals under 1.5 medians as a fraction of the median; in chunks, so
+    that no second record-long array is made."""
+    values: dict[int, int] = {}
+    for i in range(0, t_ns.size - 1, chunk):
+        d = np.diff(t_ns[i: i + chunk + 1])
+        u, c = np.unique(d, return_counts=True)
+        for v, k in zip(u.tolist(), c.tolist()):
+            values[v] = values.get(v, 0) + k
+    keys = np.array(sorted(values), dtype=np.int64)
+    cum = np.cumsum([values[k] for k in keys.tolist()])
+    total = int(cum[-1])
+    # numpy's median of an even count is the mean of the two middle values.
+    lo = keys[np.searchsorted(cum, (total - 1) // 2 + 1)]
+    hi = keys[np.searchsorted(cum, total // 2 + 1)]
+    dt = 0.5 * (float(lo) + float(hi))
+    small = keys < 1.5 * dt
+    k, c = keys[small].astype(np.float64), np.array([values[v] for v in keys[small].tolist()], dtype=np.float64)
+    mean = float(np.sum(k * c) / c.sum()) if c.sum() else 0.0
+    var = float(np.sum(c * (k - mean) ** 2) / c.sum()) if c.sum() else 0.0
+    return dt, float(np.sqrt(var)) / dt
+
+
+def _piece_plans(t_ns: np.ndarray, good: np.ndarray, seg: Segment, dt_ns: float,
+                 max_fill_samples: int, chunk: int = 1 << 22) -> tuple[list[tuple], int, int]:
+    """What :func:`uniform_pieces` does, as plans that any column can be cut by: (slice,) for a run of
+    consecutive good samples, (sample indices, grid positions, grid size) where samples are missing
+    and are filled by interpolation. Returns (plans, filled, splits). The grid positions are worked
+    out in chunks and kept only where a piece needs them (a clean record needs none)."""
+    ok = good[seg.start: seg.stop]
+    idx = None if ok.all() else np.nonzero(ok)[0] + seg.start  # None: every sample of the segment
+    m = seg.samples if idx is None else idx.size
+    if m < 2:
+        return [], 0, 0
+
+    def times(a: int, b: int) -> np.ndarray:
+        return t_ns[seg.start + a: seg.start + b] if idx is None else t_ns[idx[a:b]]
+
+    t0 = int(times(0, 1)[0])
+    # Steps of the grid index k = round((t - t0) / dt) between consecutive kept samples, where not 1.
+    odd_pos, odd_step = [], []
+    prev = None
+    for a in range(0, m, chunk):
+        k = np.round((times(a, min(a + chunk, m)) - t0) / dt_ns).astype(np.int64)
+        step = np.diff(k) if prev is None else np.diff(np.concatenate([[prev], k]))
+        off = a if prev is None else a - 1
+        w = np.nonzero(step != 1)[0]
+        odd_pos.append(w + off)
+        odd_step.append(step[w])
+        prev = int(k[-1])
+    pos, stp = np.concatenate(odd_pos), np.concatenate(odd_step)  # step between samples pos and pos + 1
+    breaks = pos[stp > max_fill_samples + 1]
+    plans, filled = [], 0
+    bounds = np.concatenate([[0], breaks + 1, [m]])
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if b - a < 2:
+            continue
+        inner = (pos >= a) & (pos < b - 1)
+        src = slice(seg.start + a, seg.start + b) if idx is None else idx[a:b]
+        if not inner.any():  # consecutive grid positions: the samples as they are
+            plans.append((src,) if idx is None or idx[b - 1] - idx[a] != b - a - 1 else
+                         (slice(int(idx[a]), int(idx[b - 1]) + 1),))
+            continue
+        kk = np.round((times(a, b) - int(times(a, a + 1)[0])) / dt_ns).astype(np.int64)
+        size = int(kk[-1]) + 1
+        if size == kk.size:
+            plans.append((src if idx is not None else np.arange(seg.start + a, seg.start + b),))
+        else:
+            plans.append((src if idx is not None else np.arange(seg.start + a, seg.start + b), kk, size))
+            filled += size - np.unique(kk).size
+    return plans, filled, int(breaks.size)
+
+
+def _cut(col: np.ndarray, plan: tuple) -> np.ndarray:
+    if len(plan) == 1:
+        return col[plan[0]]  # a view for a slice
+    src, kk, size = plan
+    return np.interp(np.arange(size), kk, col[src])
+
+
+def calibrate_columns(src, taus_count: int = 100, min_segment_s: float = 10.0, min_static_s: float = 60.0,
+                      max_fill_samples: int = 5) -> CalibrationResult:
+    """Segments, Allan deviations and five-term fits of an IMU record given as a column source
+    (``times()`` -> int64 (n,), ``column(name)`` -> a fresh float64 (n,) for each of COLUMNS).
+
+    The record is visited one column at a time, so that memory holds one column and its integral (or
+    the times), never all six: a 24-h log at 400 Hz (35 M samples) then needs ~0.8 GB instead of ~10.
+    The result equals the all-in-memory computation (the same windows, segments, pieces and sums)."""
+    t_ns = np.asarray(src.times(), dtype=np.int64)
+    n = t_ns.size
     notes: list[str] = []
-    if t_ns.size < 100:
-        raise CalibrationError(f"only {t_ns.size} IMU samples: record at least {min_static_s:.0f} s motionless")
-    finite = np.all(np.isfinite(gyro), axis=1) & np.all(np.isfinite(accel), axis=1)
+    if n < 100:
+        raise CalibrationError(f"only {n} IMU samples: record at least {min_static_s:.0f} s motionless")
+    dt_ns, jitter = _interval_stats(t_ns)
+    w = window_size(dt_ns * 1e-9)
+    gaps = gap_windows(t_ns, w)
+    del t_ns  # the times and a column are never held together: read again for the segments
+    finite = np.ones(n, dtype=bool)
+    sat = np.zeros(n, dtype=bool)
+    for name in COLUMNS:
+        col = src.column(name)
+        finite &= np.isfinite(col)
+        sat |= _saturated(col[:, None])
+        del col
     n_nan = int((~finite).sum())
     if n_nan:
-        if n_nan > 0.5 * t_ns.size:
-            raise CalibrationError(f"{n_nan} of {t_ns.size} IMU samples are NaN or infinite: nothing to calibrate")
+        if n_nan > 0.5 * n:
+            raise CalibrationError(f"{n_nan} of {n} IMU samples are NaN or infinite: nothing to calibrate")
         notes.append(f"{n_nan} samples with NaN/inf were treated as missing")
-    sat = _saturated(gyro) | _saturated(accel)
     if sat.any():
         notes.append(f"{int(sat.sum())} samples sit at the sensor's limits (saturated); their windows are not static")
-    dt_ns = float(np.median(np.diff(t_ns)))
     rate = 1e9 / dt_ns
-    g_clean = np.where(finite[:, None] & ~sat[:, None], gyro, np.nan)
-    a_clean = np.where(finite[:, None] & ~sat[:, None], accel, np.nan)
+    good = finite & ~sat
     # The detector needs finite values: saturated samples get a wild value so that their windows fail;
     # NaN samples get the median so that a few of them do not break a segment (they are then filled
     # or split like any missing sample).
-    det_g = np.where(sat[:, None], 1e3, np.where(finite[:, None], gyro, np.nanmedian(g_clean, axis=0)))
-    det_a = np.where(sat[:, None], 1e3, np.where(finite[:, None], accel, np.nanmedian(a_clean, axis=0)))
-    segs = static_segments(t_ns, det_g, det_a, min_duration_s=min_segment_s)
+    means, variances = [], []
+    for name in COLUMNS:
+        col = src.column(name)
+        if n_nan:
+            col[~finite] = np.median(col[good]) if good.any() else 0.0
+        col[sat] = 1e3
+        m_, v_ = window_mean_var(col, w)
+        means.append(m_)
+        variances.append(v_)
+        del col
+    stats = WindowStats(w, dt_ns * 1e-9, np.stack(means[:3], axis=1), np.stack(means[3:], axis=1),
+                        np.mean(variances[:3], axis=0), np.mean(variances[3:], axis=0), gaps)
+    t_ns = np.asarray(src.times(), dtype=np.int64)
+    segs = segments_from_windows(stats, t_ns, min_duration_s=min_segment_s)
     if not segs:
         raise CalibrationError(
-            f"no static part of at least {min_segment_s:.0f} s in {t_ns.size / rate:.0f} s of data: the IMU moved "
+            f"no static part of at least {min_segment_s:.0f} s in {n / rate:.0f} s of data: the IMU moved "
             "throughout; use a log with the IMU motionless (a calibration log, or a flight with a still start), "
             "or lower --min-segment")
     static_s = sum(s.samples for s in segs) / rate
@@ -103,30 +232,38 @@ def calibrate(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, taus_count:
         raise CalibrationError(
             f"only {static_s:.0f} s of static data in {len(segs)} segment(s); at least {min_static_s:.0f} s are "
             "needed (white noise needs minutes, bias instability and random walk need hours)")
-    pieces: dict[str, list[np.ndarray]] = {"gyro": [], "accel": []}
-    filled = splits = 0
-    both = np.concatenate([g_clean, a_clean], axis=1)
+    plans, filled, splits = [], 0, 0
     for seg in segs:
-        ps, f, sp = uniform_pieces(t_ns, both, seg, dt_ns, max_fill_samples)
+        ps, f, sp = _piece_plans(t_ns, good, seg, dt_ns, max_fill_samples)
+        plans += ps
         filled += f
         splits += sp
-        for p in ps:
-            pieces["gyro"].append(p[:, :3])
-            pieces["accel"].append(p[:, 3:])
     if filled:
         notes.append(f"{filled} missing samples in short gaps (<= {max_fill_samples}) were filled by linear interpolation")
     if splits:
         notes.append(f"{splits} longer gaps split static segments (not bridged)")
-    jitter = float(np.std(np.diff(t_ns)[np.diff(t_ns) < 1.5 * dt_ns])) / dt_ns
     if jitter > 0.01:
         notes.append(f"timestamp jitter is {100 * jitter:.1f} % of the sample interval; samples were taken as uniform")
+    del t_ns, finite, sat, good
+    sizes = [p[0].stop - p[0].start if len(p) == 1 and isinstance(p[0], slice) else
+             (p[2] if len(p) == 3 else p[0].size) for p in plans]
+    longest, total = max(sizes), int(sum(sizes))
+    tau0 = 1.0 / rate
+    m_log = log_spaced_m(longest + 1, taus_count)
+    octave = 2 ** np.arange(0, int(np.log2(max((longest - 1) // 2, 1))) + 1)
     allan, fits = {}, {}
     for sensor in SENSORS:
-        ps = pieces[sensor]
-        longest = max(p.shape[0] for p in ps)
-        res = with_confidence(allan_deviation(ps, rate, taus_count=taus_count))
-        octave = 2 ** np.arange(0, int(np.log2(max((longest - 1) // 2, 1))) + 1)
-        oct_res = with_confidence(allan_deviation(ps, rate, m=octave))
+        sums_log, sums_oct = [], []
+        counts_log = counts_oct = None
+        for axis in AXES:
+            col = src.column(f"{sensor}_{axis}")
+            (s_log, c_log), (s_oct, c_oct) = column_sums([_cut(col, p) for p in plans], tau0, [m_log, octave])
+            del col
+            sums_log.append(s_log)
+            sums_oct.append(s_oct)
+            counts_log, counts_oct = c_log, c_oct
+        res = with_confidence(allan_from_sums(m_log, np.stack(sums_log, axis=1), counts_log, tau0, total))
+        oct_res = with_confidence(allan_from_sums(octave, np.stack(sums_oct, axis=1), counts_oct, tau0, total))
         allan[sensor] = res
         fits[sensor] = [noise_terms(res.tau, res.adev[:, c], res.edf[:, c], oct_res.tau, oct_res.adev[:, c],
                                     oct_res.edf[:, c]) for c in range(3)]

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from pipeline.constants import GRAVITY
@@ -36,6 +37,57 @@ class Segment:
         return self.stop - self.start
 
 
+@dataclass
+class WindowStats:
+    """Per-window statistics of an IMU record that the detector needs: means per axis, the mean of
+    the per-axis variances per sensor, and whether a long timing gap falls in the window. They can be
+    accumulated one axis at a time (:func:`window_mean_var`), so a record longer than memory is
+    detected column by column."""
+
+    w: int  # samples per window
+    dt: float  # median sample interval [s]
+    g_mean: np.ndarray  # (n_win, 3)
+    a_mean: np.ndarray  # (n_win, 3)
+    g_var: np.ndarray  # (n_win,) mean over the axes of the within-window variance
+    a_var: np.ndarray
+    gap_win: np.ndarray  # (n_win,) bool
+
+
+@numba.njit(cache=True)
+def window_mean_var(col, w):
+    """Mean and (population) variance of each complete window of ``w`` samples of one column, as
+    numpy's mean / var over the reshaped windows compute them (two passes per window)."""
+    n_win = col.shape[0] // w
+    mean = np.empty(n_win)
+    var = np.empty(n_win)
+    for j in range(n_win):
+        s = 0.0
+        for i in range(j * w, (j + 1) * w):
+            s += col[i]
+        mu = s / w
+        q = 0.0
+        for i in range(j * w, (j + 1) * w):
+            d = col[i] - mu
+            q += d * d
+        mean[j] = mu
+        var[j] = q / w
+    return mean, var
+
+
+def window_size(dt: float, window_s: float = 1.0) -> int:
+    return max(int(round(window_s / dt)), 4)
+
+
+def gap_windows(t_ns: np.ndarray, w: int, max_gap_s: float = 0.5) -> np.ndarray:
+    """Windows in which a timing gap longer than ``max_gap_s`` starts."""
+    n_win = t_ns.size // w
+    cut = n_win * w
+    gaps = np.diff(t_ns) > max_gap_s * 1e9
+    gap_win = np.zeros(n_win, dtype=bool)
+    gap_win[np.nonzero(gaps[: cut - 1])[0] // w] = True
+    return gap_win
+
+
 def static_segments(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, window_s: float = 1.0,
                     min_duration_s: float = 10.0, variance_factor: float = 3.0,
                     max_gap_s: float = 0.5) -> list[Segment]:
@@ -45,17 +97,25 @@ def static_segments(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, windo
     if n < 4:
         return []
     dt = float(np.median(np.diff(t_ns))) * 1e-9
-    w = max(int(round(window_s / dt)), 4)
+    w = window_size(dt, window_s)
     n_win = n // w
     if n_win < 1:
         return []
-    cut = n_win * w
-    g = np.asarray(gyro[:cut], dtype=np.float64).reshape(n_win, w, 3)
-    a = np.asarray(accel[:cut], dtype=np.float64).reshape(n_win, w, 3)
-    g_mean = g.mean(axis=1)
-    a_mean = a.mean(axis=1)
-    g_var = g.var(axis=1).mean(axis=1)
-    a_var = a.var(axis=1).mean(axis=1)
+    cols = [window_mean_var(np.ascontiguousarray(x[:, c], dtype=np.float64), w) for x in (gyro, accel) for c in range(3)]
+    stats = WindowStats(w, dt, np.stack([m for m, _ in cols[:3]], axis=1), np.stack([m for m, _ in cols[3:]], axis=1),
+                        np.mean([v for _, v in cols[:3]], axis=0), np.mean([v for _, v in cols[3:]], axis=0),
+                        gap_windows(t_ns, w, max_gap_s))
+    return segments_from_windows(stats, t_ns, min_duration_s, variance_factor)
+
+
+def segments_from_windows(stats: WindowStats, t_ns: np.ndarray, min_duration_s: float = 10.0,
+                          variance_factor: float = 3.0) -> list[Segment]:
+    """The static segments from the window statistics (``t_ns`` only for the segments' times)."""
+    w, dt = stats.w, stats.dt
+    g_mean, a_mean, g_var, a_var, gap_win = stats.g_mean, stats.a_mean, stats.g_var, stats.a_var, stats.gap_win
+    n_win = g_var.size
+    if n_win < 1:
+        return []
     # Noise level: the quietest windows are static ones (a calibration log is all quiet).
     quiet = max(n_win // 10, 1)
     g_noise = np.sort(g_var)[:quiet].mean()
@@ -69,11 +129,6 @@ def static_segments(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, windo
         bias = np.median(g_mean[static], axis=0)
         tol = 6.0 * np.sqrt(g_noise / w) + 2e-3
         static &= np.all(np.abs(g_mean - bias) < tol, axis=1)
-    # Long timing gaps end the static run there (short ones are filled later, see calibrate).
-    gaps = np.diff(t_ns) > max_gap_s * 1e9
-    gap_win = np.zeros(n_win, dtype=bool)
-    gap_idx = np.nonzero(gaps[: cut - 1])[0] // w
-    gap_win[gap_idx] = True
 
     segments = []
     i = 0

@@ -123,13 +123,14 @@ class StreamingCleaner:
             return
         self.zero += int(np.count_nonzero(np.asarray(stamps) == 0))
         self.out_of_order += int(np.count_nonzero(np.diff(t) < 0))
+        with_prev = t if self._last_in is None else np.concatenate([[self._last_in], t])
         if self._last_in is not None and t[0] < self._last_in:
             self.out_of_order += 1
         self._last_in = int(t[-1])
         self.count_in += t.size
         self.block_min.append(int(t.min()))
-        if t.size > 1:
-            self.block_dt_median.append(float(np.median(np.diff(np.sort(t)))))
+        if with_prev.size > 1:
+            self.block_dt_median.append(float(np.median(np.diff(np.sort(with_prev)))))
 
     def clean(self, blocks):
         """Yield (t, values) in time order, duplicates removed; ``blocks`` in the order scanned."""
@@ -187,7 +188,7 @@ class StreamingCleaner:
         """The same fields as :func:`clean_series`'s (after :meth:`clean` has been consumed)."""
         stats: dict = {"count": self.count, "out_of_order": self.out_of_order, "duplicates": self.duplicates,
                        "zero_stamps": self.zero}
-        if self.count > 1:
+        if self.count > 1 and self.nominal > 0:
             stats.update({"rate_hz": 1e9 / self.nominal, "gaps": self.gaps, "dropped": self.dropped,
                           "largest_gap_s": float(self.largest_gap * 1e-9), "jitter_std_ns": self.jitter})
         stats["span_ns"] = [self.first_t, self.last_t] if self.count else None
