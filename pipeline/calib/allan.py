@@ -113,34 +113,54 @@ def allan_deviation(segments: list[np.ndarray], rate_hz: float, m: np.ndarray | 
 
 
 @numba.njit(cache=True)
-def _integrate_into(y, mean, tau0, x):
-    """x[0] = 0, x[i + 1] = tau0 * sum_{j <= i} (y[j] - mean): integrate_rate for one column, written
-    into ``x`` (the same sequential sum as numpy's cumsum, without a de-meaned copy of ``y``)."""
+def _integrate_in_place(y, mean, tau0):
+    """Overwrite ``y`` with x[1:], x = [0, cumsum(y - mean) tau0] (integrate_rate for one column; x[0]
+    = 0 is implicit). The same sequential sum as numpy's cumsum, so the same bits, without a second
+    array: for a 24-h log at 400 Hz the integral is 280 MB a column."""
     s = 0.0
-    x[0] = 0.0
     for i in range(y.shape[0]):
         s += y[i] - mean
-        x[i + 1] = s
-    for i in range(1, x.shape[0]):
-        x[i] *= tau0
+        y[i] = s
+    for i in range(y.shape[0]):
+        y[i] *= tau0
+
+
+@numba.njit(cache=True, parallel=True)
+def _second_difference_sums_implicit(z, m_values):
+    """_second_difference_sums for one row x = [0, z]: sum_i (x[i+2m] - 2 x[i+m] + x[i])^2 per m."""
+    n = z.shape[0] + 1
+    nm = m_values.shape[0]
+    out = np.zeros(nm)
+    for j in numba.prange(nm):
+        m = m_values[j]
+        terms = n - 2 * m
+        if terms <= 0:
+            continue
+        d = z[2 * m - 1] - 2.0 * z[m - 1]  # i = 0: x[0] = 0
+        s = d * d
+        for i in range(1, terms):
+            d = z[i + 2 * m - 1] - 2.0 * z[i + m - 1] + z[i - 1]
+            s += d * d
+        out[j] = s
+    return out
 
 
 def column_sums(pieces: list[np.ndarray], tau0: float, m_sets: list[np.ndarray],
                 remove_mean: bool = True) -> list[tuple[np.ndarray, np.ndarray]]:
     """For one column given as uniformly sampled pieces (1-D), the second-difference sums and term
-    counts of each set of averaging factors: what :func:`allan_deviation` pools, computed with one
-    integral per piece shared by every set, and only that integral in memory beside the data (a
-    column of a 24-h log at 400 Hz is 280 MB; all six columns and their integrals would be 3.3 GB)."""
+    counts of each set of averaging factors: what :func:`allan_deviation` pools, with one integral
+    per piece shared by every set. Each piece is integrated in place (its values are overwritten:
+    pass views of a column that is not needed afterwards, or copies), so memory holds the column
+    alone: a column of a 24-h log at 400 Hz is 280 MB, all six and their integrals would be 3.3 GB."""
     out = [(np.zeros(m.size), np.zeros(m.size, dtype=np.int64)) for m in m_sets]
     for y in pieces:
-        y = np.ascontiguousarray(y, dtype=np.float64)
-        x = np.empty(y.size + 1)
-        _integrate_into(y, float(y.mean()) if remove_mean else 0.0, tau0, x)
-        xt = x.reshape(1, -1)
+        if not (isinstance(y, np.ndarray) and y.dtype == np.float64 and y.flags.c_contiguous and y.flags.writeable):
+            y = np.array(y, dtype=np.float64)
+        _integrate_in_place(y, float(y.mean()) if remove_mean else 0.0, tau0)
         for (sums, counts), m in zip(out, m_sets):
-            sums += _second_difference_sums(xt, np.asarray(m, dtype=np.int64))[:, 0]
-            counts += np.maximum(x.size - 2 * m, 0)
-        del x, xt
+            m = np.asarray(m, dtype=np.int64)
+            sums += _second_difference_sums_implicit(y, m)
+            counts += np.maximum(y.size + 1 - 2 * m, 0)
     return out
 
 
