@@ -133,6 +133,7 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
     shift0 = model.timeshift_s if cfg.time_offset in ("auto", "camchain") else float(cfg.time_offset)
     R_bc = model.R_body_cam
     rows = []
+    shift_ns = int(round(shift0 * 1e9))
     kcfg = cfg.keyframe
     key = None  # (frame index, t_cam, track ids, pixels)
     prev_t = None
@@ -143,8 +144,8 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
         predict = None
         prior_c = None
         if prev_t is not None and gyro is not None:
-            t0 = prev_t + int(round(shift0 * 1e9))
-            t1 = t_cam + int(round(shift0 * 1e9))
+            t0 = prev_t + shift_ns
+            t1 = t_cam + shift_ns
             if gyro.covers(np.array([t0, t1])).all():
                 r_b = gyro.relative(np.array([t0]), np.array([t1]))[0]
                 prior_c = R_bc.T @ quat_to_matrix(quat_from_rotvec(r_b)) @ R_bc
@@ -155,9 +156,8 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
             img_m = img
         step = tracker.step(img_m, predict)
         if step is not None:
-            n_prior = tilt.ground_normal_cam(prev_t + int(round(shift0 * 1e9))) if tilt is not None else None
-            shift = int(round(shift0 * 1e9))
-            motionless = still is not None and _inside(still, prev_t + shift, t_cam + shift)
+            n_prior = tilt.ground_normal_cam(prev_t + shift_ns) if tilt is not None else None
+            motionless = still is not None and _inside(still, prev_t + shift_ns, t_cam + shift_ns)
             fr = rotation_from_flow(step.prev, step.cur, model.K, model.dist, prior_c, u_prev=u_prev,
                                     normal_prior=n_prior, normal_sigma_rad=np.radians(cfg.normal_sigma_deg),
                                     try_essential=essential_wait == 0, motionless=motionless)
@@ -177,8 +177,8 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
                     common, a, b = np.intersect1d(key[2], step.ids, assume_unique=True, return_indices=True)
                     if (t_cam - key[1]) * 1e-9 >= kcfg.max_s or common.size < max(kcfg.min_share * key[2].size,
                                                                                   kcfg.min_common):
-                        km = _keyframe_pair((key[0], key[1], key[3]), t_cam, step.cur[b], a, model, gyro, tilt,
-                                            shift0, cfg)
+                        km = _keyframe_pair(key[1], key[3][a], t_cam, step.cur[b], model, gyro, tilt, shift_ns,
+                                            kcfg)
                         key = (i, t_cam, step.ids, step.cur)
             rows.append((prev_t, t_cam, fr, km))
         prev_t, prev_img = t_cam, img
@@ -193,18 +193,16 @@ def _inside(intervals: np.ndarray, t0: int, t1: int) -> bool:
     return i >= 0 and t1 <= intervals[i, 1]
 
 
-def _keyframe_pair(key, t_cam: int, cur: np.ndarray, a: np.ndarray, model: CameraModel,
-                   gyro: GyroAttitude | None, tilt: TiltPrior | None, shift0: float, cfg: FlowConfig):
+def _keyframe_pair(t_key: int, key_pts: np.ndarray, t_cam: int, cur: np.ndarray, model: CameraModel,
+                   gyro: GyroAttitude | None, tilt: TiltPrior | None, shift_ns: int, kcfg: KeyframeConfig):
     """(t_key, t_now, measurement) from the keyframe's tracks still alive now (:func:`keyframe_measurement`)."""
     R_bc = model.R_body_cam
-    shift = int(round(shift0 * 1e9))
-    t_key, key_pts = key[1], key[2]
     prior = np.eye(3)
-    if gyro is not None and gyro.covers(np.array([t_key + shift, t_cam + shift])).all():
-        r_b = gyro.relative(np.array([t_key + shift]), np.array([t_cam + shift]))[0]
+    if gyro is not None and gyro.covers(np.array([t_key + shift_ns, t_cam + shift_ns])).all():
+        r_b = gyro.relative(np.array([t_key + shift_ns]), np.array([t_cam + shift_ns]))[0]
         prior = R_bc.T @ quat_to_matrix(quat_from_rotvec(r_b)) @ R_bc
-    n_prior = tilt.ground_normal_cam(t_cam + shift) if tilt is not None else None
-    return t_key, t_cam, keyframe_measurement(key_pts[a], cur, model.K, model.dist, prior, n_prior, cfg.keyframe)
+    n_prior = tilt.ground_normal_cam(t_cam + shift_ns) if tilt is not None else None
+    return t_key, t_cam, keyframe_measurement(key_pts, cur, model.K, model.dist, prior, n_prior, kcfg)
 
 
 def finish_flow(rows: list[tuple[int, int, object]], model: CameraModel, gyro: GyroAttitude | None,
