@@ -91,7 +91,7 @@ def calibrate(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, taus_count:
                              taus_count, min_segment_s, min_static_s, max_fill_samples)
 
 
-def _interval_stats(t_ns: np.ndarray, chunk: int = 1 << 22) -> tuple[float, float]:
+def _interval_stats(t_ns: np.ndarray, chunk: int = 1 << 20) -> tuple[float, float]:
     """The median sample interval [ns] (exact: intervals are integers, counted per value) and the
     jitter, the std of the intervals under 1.5 medians as a fraction of the median; in chunks, so
     that no second record-long array is made."""
@@ -116,7 +116,7 @@ def _interval_stats(t_ns: np.ndarray, chunk: int = 1 << 22) -> tuple[float, floa
 
 
 def _piece_plans(t_ns: np.ndarray, good: np.ndarray, seg: Segment, dt_ns: float,
-                 max_fill_samples: int, chunk: int = 1 << 22) -> tuple[list[tuple], int, int]:
+                 max_fill_samples: int, chunk: int = 1 << 20) -> tuple[list[tuple], int, int]:
     """What :func:`uniform_pieces` does, as plans that any column can be cut by: (slice,) for a run of
     consecutive good samples, (sample indices, grid positions, grid size) where samples are missing
     and are filled by interpolation. Returns (plans, filled, splits). The grid positions are worked

@@ -78,13 +78,16 @@ def window_size(dt: float, window_s: float = 1.0) -> int:
     return max(int(round(window_s / dt)), 4)
 
 
-def gap_windows(t_ns: np.ndarray, w: int, max_gap_s: float = 0.5) -> np.ndarray:
-    """Windows in which a timing gap longer than ``max_gap_s`` starts."""
+def gap_windows(t_ns: np.ndarray, w: int, max_gap_s: float = 0.5, chunk: int = 1 << 22) -> np.ndarray:
+    """Windows in which a timing gap longer than ``max_gap_s`` starts (in chunks: no second
+    record-long array)."""
     n_win = t_ns.size // w
     cut = n_win * w
-    gaps = np.diff(t_ns) > max_gap_s * 1e9
     gap_win = np.zeros(n_win, dtype=bool)
-    gap_win[np.nonzero(gaps[: cut - 1])[0] // w] = True
+    for a in range(0, max(cut - 1, 0), chunk):
+        b = min(a + chunk, cut - 1)
+        gaps = np.nonzero(np.diff(t_ns[a: b + 1]) > max_gap_s * 1e9)[0] + a
+        gap_win[gaps // w] = True
     return gap_win
 
 

@@ -135,7 +135,7 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
     rows = []
     shift_ns = int(round(shift0 * 1e9))
     kcfg = cfg.keyframe
-    key = None  # (frame index, t_cam, track ids, pixels)
+    keys: list[tuple] = []  # open keyframes, staggered: (frame index, t_cam, track ids, pixels)
     prev_t = None
     prev_img = None
     u_prev = None
@@ -168,19 +168,27 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
                 essential_wait = 20
             good = fr.method == "homography" and fr.inliers >= cfg.min_inliers
             u_prev = fr.u if (good and cfg.smooth_translation) else None  # restarts after a bad pair
-            km = None
+            kms = []
             if kcfg is not None:
-                if key is None or key[0] == i - 1:
-                    # The keyframe's tracks include the corners detected on it for this step.
-                    key = (i - 1, prev_t, step.ids, step.prev)
-                else:
+                still_open = []
+                for key in keys:
+                    if key[0] == i - 1:
+                        # A keyframe's tracks include the corners detected on it for this step.
+                        still_open.append((i - 1, key[1], step.ids, step.prev))
+                        continue
                     common, a, b = np.intersect1d(key[2], step.ids, assume_unique=True, return_indices=True)
                     if (t_cam - key[1]) * 1e-9 >= kcfg.max_s or common.size < max(kcfg.min_share * key[2].size,
                                                                                   kcfg.min_common):
-                        km = _keyframe_pair(key[1], key[3][a], t_cam, step.cur[b], model, gyro, tilt, shift_ns,
-                                            kcfg)
-                        key = (i, t_cam, step.ids, step.cur)
-            rows.append((prev_t, t_cam, fr, km))
+                        kms.append(_keyframe_pair(key[1], key[3][a], t_cam, step.cur[b], model, gyro, tilt,
+                                                  shift_ns, kcfg))
+                    else:
+                        still_open.append(key)
+                keys = still_open
+                # Keyframes open every max_s / staggered: a normal that often, each over a full baseline.
+                if len(keys) < kcfg.staggered and (not keys or (t_cam - max(k[1] for k in keys)) * 1e-9
+                                                   >= kcfg.max_s / kcfg.staggered - 1e-6):
+                    keys.append((i, t_cam, step.ids, step.cur))
+            rows.append((prev_t, t_cam, fr, kms))
         prev_t, prev_img = t_cam, img
         if progress:
             progress(i)
@@ -259,7 +267,7 @@ def finish_flow(rows: list[tuple[int, int, object]], model: CameraModel, gyro: G
         for j in np.nonzero(bad & ok)[0]:
             reason[j] = f"disagrees with the gyro by {disagreement[j]:.2f} deg"
         ok &= ~bad
-    keyframes = _keyframe_table([r[3] for r in rows if len(r) > 3 and r[3] is not None], R_bc, shift, gyro, cfg)
+    keyframes = _keyframe_table([km for r in rows if len(r) > 3 for km in r[3]], R_bc, shift, gyro, cfg)
     return FlowResult(t0, t1, rotvec, cov, tracks, inliers, resid, method, ok, reason, float(offset), float(est),
                       float(est_sigma), source, disagreement, keyframes)
 

@@ -45,6 +45,7 @@ class KeyframeConfig:
     # figure-eight, 2 s gave 31 with the same error: rotation and perspective change the patches),
     max_s: float = 1.0
     min_share: float = 0.5  # ... or when fewer of the keyframe's tracks than this are left
+    staggered: int = 4  # keyframes open at once, max_s / staggered apart: a normal every 0.25 s
     min_common: int = 40  # tracks common to the keyframe and the current frame
     min_parallax: float = 0.03  # |t / d| below this: the normal is not observable enough
     min_inlier_ratio: float = 0.8  # of the common tracks: below, the scene is not one plane

@@ -26,6 +26,7 @@ class TrackerConfig:
     min_distance: int = 12
     block_size: int = 7
     window: int = 21  # low-contrast ground (a lawn) needs the larger window: median error 0.018 -> 0.013 deg
+    check_window: int = 11  # the forward-backward check's window
     levels: int = 1  # pyramid levels above the base (with a good prediction, one is enough)
     levels_unpredicted: int = 3
     fb_threshold_px: float = 1.0
@@ -132,7 +133,10 @@ class KltTracker:
             cur, st, _ = cv2.calcOpticalFlowPyrLK(self._img, img, prev, None, winSize=win, maxLevel=levels, criteria=crit)
         # The backward check starts at the original positions, a fraction of a pixel away for a good
         # track: no pyramid is needed for it (a track that needs one has failed anyway).
-        back, st2, _ = cv2.calcOpticalFlowPyrLK(img, self._img, cur, prev.copy(), winSize=win, maxLevel=0,
+        # It only has to say whether the track came back, not where to a tenth of a pixel: the small
+        # window does that for a third of the large one's cost.
+        bwin = (cfg.check_window, cfg.check_window)
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(img, self._img, cur, prev.copy(), winSize=bwin, maxLevel=0,
                                                 criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         fb = np.linalg.norm((back - prev).reshape(-1, 2), axis=1)
         h, w = img.shape[:2]
