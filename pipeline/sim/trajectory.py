@@ -267,26 +267,9 @@ def survey_flight(plan: SurveyPlan) -> Trajectory:
 
     The number of survey legs is chosen to fill ``plan.duration_s``; the remainder is spent hovering.
     """
-    steps: list[tuple[float, np.ndarray, float]] = []
-    yaws: list[tuple[float, float, float]] = []
-    phases: list[Phase] = []
-    sig = plan.turn_sigma_s
-    climb_s = (plan.altitude_m - plan.gear_height_m) / plan.climb_rate_m_s
-    vz = plan.climb_rate_m_s
-    margin = 5.0 * sig  # keeps smoothed manoeuvres apart from the static parts (pulse < 4e-6 there)
-
-    t = plan.static_start_s + margin
-    phases.append(Phase("static_start", 0.0, plan.static_start_s))
+    steps, yaws, phases, t = _take_off(plan)
+    sig, climb_s, vz, margin = _timing(plan)
     takeoff = plan.static_start_s
-    steps.append((t, np.array([0.0, 0.0, vz]), sig))
-    steps.append((t + climb_s, np.array([0.0, 0.0, -vz]), sig))
-    phases.append(Phase("climb", takeoff, t + climb_s + margin))
-    t += climb_s + margin
-
-    if plan.yaw_spin:
-        yaws.append((t + 2.0 * sig, 2.0 * np.pi, 2.0 * sig))
-        phases.append(Phase("yaw_spin", t, t + 4.0 * sig + margin))
-        t += 4.0 * sig + margin
 
     # Fixed cost of what follows the survey's stop: descent, landing margin, static end.
     tail = climb_s + 2 * margin + plan.static_end_s
@@ -335,31 +318,22 @@ def survey_flight(plan: SurveyPlan) -> Trajectory:
     phases.append(Phase("static_end", t, plan.duration_s))
     motors = (takeoff, t)
 
-    return Trajectory(
-        duration_s=float(plan.duration_s),
-        p0=np.array([0.0, 0.0, plan.gear_height_m]),
-        yaw0=float(plan.yaw0_rad),
-        step_t=np.array([s[0] for s in steps]),
-        step_dv=np.array([s[1] for s in steps]).reshape(-1, 3),
-        step_sigma=np.array([s[2] for s in steps]),
-        yaw_t=np.array([y[0] for y in yaws]),
-        yaw_d=np.array([y[1] for y in yaws]),
-        yaw_sigma=np.array([y[2] for y in yaws]),
-        phases=tuple(phases),
-        motors=motors,
-    )
+    return _as_trajectory(plan, steps, yaws, phases, motors)
 
 
-def _cruise_window(plan: SurveyPlan) -> tuple[list, list, list, float, float, float]:
-    """Still start, climb and (optionally) a yaw spin; then the cruise window up to the descent, which
-    follows, then the still end. Returns steps, yaws, phases, cruise start, cruise end and the motors'
-    stop time."""
-    sig = plan.turn_sigma_s
-    climb_s = (plan.altitude_m - plan.gear_height_m) / plan.climb_rate_m_s
-    vz = plan.climb_rate_m_s
-    margin = 5.0 * sig
-    steps: list = []
-    yaws: list = []
+def _timing(plan: SurveyPlan) -> tuple[float, float, float, float]:
+    """Manoeuvre width, climb duration, climb rate and the margin that keeps smoothed manoeuvres
+    apart from the static parts (5 widths: the pulse is below 4e-6 there)."""
+    return plan.turn_sigma_s, (plan.altitude_m - plan.gear_height_m) / plan.climb_rate_m_s, plan.climb_rate_m_s, \
+        5.0 * plan.turn_sigma_s
+
+
+def _take_off(plan: SurveyPlan) -> tuple[list, list, list, float]:
+    """Motionless start, climb to the altitude and (optionally) a yaw spin: velocity steps, yaw steps,
+    phases, and the time the flight proper may begin."""
+    steps: list[tuple[float, np.ndarray, float]] = []
+    yaws: list[tuple[float, float, float]] = []
+    sig, climb_s, vz, margin = _timing(plan)
     phases = [Phase("static_start", 0.0, plan.static_start_s)]
     t = plan.static_start_s + margin
     steps += [(t, np.array([0.0, 0.0, vz]), sig), (t + climb_s, np.array([0.0, 0.0, -vz]), sig)]
@@ -369,6 +343,14 @@ def _cruise_window(plan: SurveyPlan) -> tuple[list, list, list, float, float, fl
         yaws.append((t + 2.0 * sig, 2.0 * np.pi, 2.0 * sig))
         phases.append(Phase("yaw_spin", t, t + 4.0 * sig + margin))
         t += 4.0 * sig + margin
+    return steps, yaws, phases, t
+
+
+def _cruise_window(plan: SurveyPlan) -> tuple[list, list, list, float, float, float]:
+    """The take-off (:func:`_take_off`), then the cruise window up to the descent, which follows, then
+    the still end. Returns steps, yaws, phases, cruise start, cruise end and the motors' stop time."""
+    steps, yaws, phases, t = _take_off(plan)
+    sig, climb_s, vz, margin = _timing(plan)
     tail = climb_s + 2 * margin + plan.static_end_s
     end = plan.duration_s - tail
     if end - t < 30.0:
