@@ -405,6 +405,29 @@ def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, a
 
 
 @numba.njit(cache=True)
+def _apply_waiting(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, pend_cam, cam_f, cam_C, R_pend_cam,
+                   accel_sigma, H, tilt_floor2, adapt, adapt_on, adapt_weight, accel_gate, adapt_cap, cam_floor2,
+                   cam_gate, counts, updates, k, t_now, last_cam):
+    """Every measurement that waited (zero rate, gravity, camera tilt), applied now that no flow pair
+    is open; ``counts`` (zero rate, gravity used, camera used, camera rejected) and ``updates[k]`` are
+    updated in place. Returns R, b, P and the time of the last camera tilt update."""
+    if pend_acc or pend_zr:
+        R, b, P, used = _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, accel_sigma, H,
+                                       tilt_floor2, adapt, adapt_on, adapt_weight, accel_gate, adapt_cap)
+        counts[0] += pend_zr
+        counts[1] += used
+        updates[k] |= (1 if used else 0) | (4 if pend_zr else 0)
+    if pend_cam:
+        R, b, P, used, d2 = _apply_camera_tilt(R, b, P, cam_f, cam_C, R_pend_cam, H, cam_floor2, cam_gate)
+        counts[2] += used
+        counts[3] += not used
+        if used:
+            updates[k] |= 2
+            last_cam = t_now
+    return R, b, P, last_cam
+
+
+@numba.njit(cache=True)
 def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r, flow_cov, flow_ok,
          use_accel, use_flow, accel_sigma, accel_gate_g, accel_gate_rate, flow_gate, accel_every,
          flow_scale_error, flow_floor, recover_after, recover_bias, still, q_white, tilt_floor2,
@@ -427,8 +450,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
     j = 0  # the flow pair being waited for (opened when pre_on)
     n_flow_used = 0
     n_flow_rejected = 0
-    n_accel_used = 0
-    n_zero_rate = 0
+    counts = np.zeros(4, np.int64)  # zero rate, gravity used, camera tilt used, camera tilt rejected
     rejected_run = 0
     acc_sum = np.zeros(3)
     gyr_sum = np.zeros(3)
@@ -467,8 +489,6 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
     cam_f = np.zeros(3)
     cam_C = np.zeros((3, 3))
     R_pend_cam = np.eye(3)
-    n_cam_used = 0
-    n_cam_rejected = 0
     last_cam = t_ns[0] - cam_hold_ns - 1  # time of the last camera tilt update
     updates = np.zeros(n, np.int8)  # per sample: 1 gravity, 2 camera tilt, 4 zero rate, 8 flow
     Rs[0] = R
@@ -537,23 +557,11 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
                             rejected_run = 0
                 pre_on = False
                 j += 1
-                if pend_acc or pend_zr:
-                    R, b, P, used = _apply_pending(R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f,
-                                                   R_pend, accel_sigma, H, tilt_floor2, adapt_acc, adapt_on,
-                                                   adapt_w_accel, accel_gate, adapt_cap)
-                    n_zero_rate += pend_zr
-                    n_accel_used += used
-                    updates[k + 1] |= (1 if used else 0) | (4 if pend_zr else 0)
-                    pend_acc = False
-                    pend_zr = False
-                if pend_cam:
-                    R, b, P, used, d2 = _apply_camera_tilt(R, b, P, cam_f, cam_C, R_pend_cam, H, cam_floor2, cam_gate)
-                    n_cam_used += used
-                    n_cam_rejected += not used
-                    updates[k + 1] |= 2 if used else 0
-                    if used:
-                        last_cam = t_evt
-                    pend_cam = False
+                R, b, P, last_cam = _apply_waiting(
+                    R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend, pend_cam, cam_f, cam_C,
+                    R_pend_cam, accel_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate, adapt_cap,
+                    cam_floor2, cam_gate, counts, updates, k + 1, t_evt, last_cam)
+                pend_acc = pend_zr = pend_cam = False
             else:
                 R_clone[:, :] = R
                 P0b[:, :] = P[0:3, 3:6]
@@ -613,30 +621,19 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
             R_pend_cam[:, :] = R
             pend_cam = True
             ci += 1
-        if not pre_on and (pend_acc or pend_zr):
-            R, b, P, used = _apply_pending(R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend,
-                                           accel_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate,
-                                           adapt_cap)
-            n_zero_rate += pend_zr
-            n_accel_used += used
-            updates[k + 1] |= (1 if used else 0) | (4 if pend_zr else 0)
-            pend_acc = False
-            pend_zr = False
-        if not pre_on and pend_cam:
-            R, b, P, used, d2 = _apply_camera_tilt(R, b, P, cam_f, cam_C, R_pend_cam, H, cam_floor2, cam_gate)
-            n_cam_used += used
-            n_cam_rejected += not used
-            updates[k + 1] |= 2 if used else 0
-            if used:
-                last_cam = tb
-            pend_cam = False
+        if not pre_on and (pend_acc or pend_zr or pend_cam):
+            R, b, P, last_cam = _apply_waiting(
+                R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend, pend_cam, cam_f, cam_C, R_pend_cam,
+                accel_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate, adapt_cap, cam_floor2,
+                cam_gate, counts, updates, k + 1, tb, last_cam)
+            pend_acc = pend_zr = pend_cam = False
         Rs[k + 1] = R
         bs[k + 1] = b
         Ps[k + 1] = P
-    return (Rs, bs, Ps, n_flow_used, n_flow_rejected, n_accel_used, n_zero_rate,
+    return (Rs, bs, Ps, n_flow_used, n_flow_rejected, counts[1], counts[0],
             adapt_acc[1] / adapt_acc[2] if adapt_acc[2] > 0 else 1.0,
             adapt_flow[1] / adapt_flow[2] if adapt_flow[2] > 0 else 1.0, adapt_acc[3], adapt_flow[3],
-            n_cam_used, n_cam_rejected, updates)
+            counts[2], counts[3], updates)
 
 
 @dataclass
