@@ -253,12 +253,9 @@ def finish_flow(rows: list[tuple[int, int, object]], model: CameraModel, gyro: G
     shift = int(round(offset * 1e9))
     t0 = t0c + shift
     t1 = t1c + shift
-    disagreement = np.full(n, np.nan)
+    disagreement = gyro_disagreement_deg(gyro, t0, t1, rotvec)
     if gyro is not None and n:
-        cover = gyro.covers(t0) & gyro.covers(t1)
-        r_g = gyro.relative(t0, t1)
-        disagreement = np.degrees(np.linalg.norm(r_g - rotvec, axis=1))
-        disagreement[~cover] = np.nan
+        cover = np.isfinite(disagreement)
         typical = disagreement[ok & cover]
         gate = cfg.gate_max_deg
         if typical.size >= 20:
@@ -270,6 +267,18 @@ def finish_flow(rows: list[tuple[int, int, object]], model: CameraModel, gyro: G
     keyframes = _keyframe_table([km for r in rows if len(r) > 3 for km in r[3]], R_bc, shift, gyro, cfg)
     return FlowResult(t0, t1, rotvec, cov, tracks, inliers, resid, method, ok, reason, float(offset), float(est),
                       float(est_sigma), source, disagreement, keyframes)
+
+
+def gyro_disagreement_deg(gyro: GyroAttitude | None, t0: np.ndarray, t1: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
+    """Angle between each measured rotation (body frame, t0 -> t1 on the IMU clock) and the gyro's
+    [deg]; NaN where the gyro does not cover the interval (or there is no gyro)."""
+    out = np.full(t0.size, np.nan)
+    if gyro is None or t0.size == 0:
+        return out
+    cover = gyro.covers(t0) & gyro.covers(t1)
+    out[:] = np.degrees(np.linalg.norm(gyro.relative(t0, t1) - rotvec, axis=1))
+    out[~cover] = np.nan
+    return out
 
 
 def _keyframe_table(kms: list, R_bc: np.ndarray, shift: int, gyro: GyroAttitude | None, cfg: FlowConfig) -> dict:
@@ -284,12 +293,9 @@ def _keyframe_table(kms: list, R_bc: np.ndarray, shift: int, gyro: GyroAttitude 
         cov = np.array([R_bc @ x.cov_rot @ R_bc.T for x in ms]).reshape(m, 3, 3)
     ok = np.array([x.rot_ok for x in ms], dtype=bool)
     reason = [x.rot_reason for x in ms]
-    disagreement = np.full(m, np.nan)
+    disagreement = gyro_disagreement_deg(gyro, t0, t1, rotvec)
     if gyro is not None and m:
-        cover = gyro.covers(t0) & gyro.covers(t1)
-        disagreement = np.degrees(np.linalg.norm(gyro.relative(t0, t1) - rotvec, axis=1))
-        disagreement[~cover] = np.nan
-        for j in np.nonzero(cover & ok & (disagreement > cfg.keyframe_gate_deg))[0]:
+        for j in np.nonzero(np.isfinite(disagreement) & ok & (disagreement > cfg.keyframe_gate_deg))[0]:
             ok[j] = False
             reason[j] = f"disagrees with the gyro by {disagreement[j]:.2f} deg"
     up = np.array([-(R_bc @ x.normal_c1) for x in ms]).reshape(m, 3)  # the normal points down, at the ground
