@@ -60,6 +60,9 @@ class GyroNoise:
     # A warm-up drift seen during the flight's own still start, which a static calibration log (a
     # sensor at thermal equilibrium) cannot contain: extra bias random-walk PSD [rad^2/s^3].
     warmup_psd: float = 0.0
+    # N while the vehicle moves (motor vibration; pipeline.calib.vibration), when larger than N at
+    # rest: the angle noise of the steps outside the motionless segments. None: N everywhere.
+    white_in_motion: float | None = None
 
     @property
     def allan_bias_psd(self) -> float:
@@ -85,6 +88,7 @@ class FilterConfig:
     accel_window_s: float = 0.1
     accel_gate_g: float = 0.02
     accel_gate_rate: float = 0.2
+    gate_tilt_rate_only: bool = True  # the rate gate on the world-horizontal rate (roll and pitch) only
     # Gravity gives roll and pitch no better than this [rad], however many samples are averaged: an
     # accelerometer bias (a consumer part's zero-g offset after calibration, ~0.05-0.1 m/s^2) and
     # accelerations that last seconds are common to every update. The tilt covariance (world x, y) is
@@ -126,6 +130,14 @@ class FilterConfig:
     # In motion, no gravity update within this time of an accepted camera tilt update: the specific
     # force's direction carries the accelerations, the ground's normal does not.
     camera_supersedes_gravity_s: float = 3.0
+    # The accelerometer's bias as a state (body frame): gravity measures the vertical plus the bias's
+    # part across it (0.05 m/s^2 is 0.3 deg), the camera's ground normal measures the vertical alone,
+    # and turns rotate the bias against gravity; so in flight the bias is learned and gravity then gives
+    # the true vertical where the camera has none (a hover, the still start once smoothed). Prior sigma:
+    # a consumer part's zero-g offset after factory calibration; walk: its slow thermal drift.
+    estimate_accel_bias: bool = True
+    accel_bias_sd: float = 0.1  # [m/s^2]
+    accel_bias_walk: float = 1e-4  # [m/s^2/sqrt(s)]
     # Upper bound of the adaptive noise scale's running average (a variance factor): the average
     # forgets with adapt_weight_* per update and never passes this (Huber still down-weights single
     # outliers beyond it).
@@ -191,10 +203,11 @@ def _exp_jr_into(v, dR, Jr):
 
 
 @numba.njit(cache=True)
-def _propagate(R, b, P, w0, w1, dt, q_ang, q_bias, pre_on, J, Sig, S):
+def _propagate(R, b, P, w0, w1, dt, q_ang, q_bias, q_abias, pre_on, J, Sig, S, L):
     """One step of length dt with rates w0 -> w1 (trapezoid): nominal and error covariance, in place.
 
-    F = [[dR^T, -Jr dt], [0, I]] is applied block by block: only the attitude rows change. While a
+    State (dtheta, db, dba): F = [[dR^T, -Jr dt, 0], [0, I, 0], [0, 0, I]] is applied block by block:
+    only the attitude rows change (``L`` (3, 3) is scratch for the attitude-accel-bias block). While a
     flow pair is open (``pre_on``) the relative rotation's bias Jacobian J and its noise covariance
     Sig are pre-integrated with the same step. ``S`` is scratch space (8, 3, 3): the loop allocates nothing.
     """
@@ -219,6 +232,10 @@ def _propagate(R, b, P, w0, w1, dt, q_ang, q_bias, pre_on, J, Sig, S):
                 nn += A[r, k] * P[k, 3 + c] + Bm[r, k] * P[3 + k, 3 + c]
             M[r, c] = m
             Nn[r, c] = nn
+            ll = 0.0
+            for k in range(3):
+                ll += A[r, k] * P[k, 6 + c] + Bm[r, k] * P[3 + k, 6 + c]
+            L[r, c] = ll
     if pre_on:
         # J <- A J + B ; Sig <- A Sig A^T + q dt I
         for r in range(3):
@@ -253,8 +270,11 @@ def _propagate(R, b, P, w0, w1, dt, q_ang, q_bias, pre_on, J, Sig, S):
             P[r, c] = 0.5 * (T1[r, c] + T1[c, r])  # kept symmetric
             P[r, 3 + c] = Nn[r, c]
             P[3 + c, r] = Nn[r, c]
+            P[r, 6 + c] = L[r, c]
+            P[6 + c, r] = L[r, c]
         P[r, r] += q_ang * dt
         P[3 + r, 3 + r] += q_bias * dt
+        P[6 + r, 6 + r] += q_abias * dt
     return R, P
 
 
@@ -290,25 +310,26 @@ def _quad3(y, Si):
 
 @numba.njit(cache=True)
 def _apply(R, b, P, y, C, Sy, gate):
-    """Kalman update given the innovation y, its covariance Sy and the state-innovation covariance C (6, 3):
-    K = C Sy^-1, P <- P - K C^T (in place, kept symmetric). Rejected (nothing changed) when
+    """Kalman update given the innovation y, its covariance Sy and the state-innovation covariance C (9, 3):
+    K = C Sy^-1, P <- P - K C^T (in place, kept symmetric); ``b`` holds both biases (gyro, accel). Rejected (nothing changed) when
     y^T Sy^-1 y > gate. Written out in loops: at 20 flow pairs a second, small BLAS/LAPACK calls
     cost more than the rest of the filter."""
     Si = _inv3(Sy, np.empty((3, 3)))
     d2 = _quad3(y, Si)
     if d2 > gate:
         return R, b, P, False, d2
-    K = np.empty((6, 3))
-    dx = np.zeros(6)
-    for r in range(6):
+    nx = P.shape[0]
+    K = np.empty((nx, 3))
+    dx = np.zeros(nx)
+    for r in range(nx):
         for c in range(3):
             K[r, c] = C[r, 0] * Si[0, c] + C[r, 1] * Si[1, c] + C[r, 2] * Si[2, c]
         dx[r] = K[r, 0] * y[0] + K[r, 1] * y[1] + K[r, 2] * y[2]
     R = R @ _exp(dx[0:3])
-    for i in range(3):
+    for i in range(nx - 3):
         b[i] += dx[3 + i]
-    for r in range(6):
-        for c in range(r, 6):
+    for r in range(nx):
+        for c in range(r, nx):
             v = P[r, c] - (K[r, 0] * C[c, 0] + K[r, 1] * C[c, 1] + K[r, 2] * C[c, 2])
             w = P[c, r] - (K[c, 0] * C[r, 0] + K[c, 1] * C[r, 1] + K[c, 2] * C[r, 2])
             P[r, c] = 0.5 * (v + w)
@@ -318,7 +339,7 @@ def _apply(R, b, P, y, C, Sy, gate):
 
 @numba.njit(cache=True)
 def _update(R, b, P, y, H, Rm, gate):
-    """Standard update for a measurement linear in the error state (H: 3 x 6)."""
+    """Standard update for a measurement linear in the error state (H: 3 x 9)."""
     C = P @ H.T
     return _apply(R, b, P, y, C, H @ C + Rm, gate)
 
@@ -381,13 +402,22 @@ def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, a
         H[:, :] = 0.0
         for i in range(3):
             H[i, 3 + i] = 1.0
-        R, b, P, used, d2 = _update(R, b, P, pend_w - b, H, np.eye(3) * zr_var, 1e9)
+        R, b, P, used, d2 = _update(R, b, P, pend_w - b[0:3], H, np.eye(3) * zr_var, 1e9)
     used = False
     if pend_acc:
-        fb = (R.T @ R_pend) @ pend_f  # the specific force's direction in the current body frame
+        # The specific force's direction, its accelerometer bias removed, in the current body frame.
+        Rrel = R.T @ R_pend
+        fa = pend_f - b[3:6]
+        fa_n = np.sqrt(fa[0] * fa[0] + fa[1] * fa[1] + fa[2] * fa[2])
+        u = fa / fa_n
+        fb = Rrel @ u
         h = R.T @ np.array([0.0, 0.0, 1.0])
         H[:, :] = 0.0
         H[0:3, 0:3] = _skew(h)
+        # A bias error dba left in f moves its direction by (I - u u^T) dba / |f| (in the body frame of
+        # the measurement, rotated to now).
+        Pu = np.eye(3) - np.outer(u, u)
+        H[0:3, 6:9] = (Rrel @ Pu) / fa_n
         y = fb - h
         C = P @ H.T
         S0 = H @ C
@@ -428,17 +458,18 @@ def _apply_waiting(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, p
 
 
 @numba.njit(cache=True)
-def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r, flow_cov, flow_ok,
+def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1, flow_r, flow_cov, flow_ok,
          use_accel, use_flow, accel_sigma, accel_gate_g, accel_gate_rate, flow_gate, accel_every,
          flow_scale_error, flow_floor, recover_after, recover_bias, still, q_white, tilt_floor2,
          adapt_on, adapt_w_accel, adapt_w_flow, accel_gate, accel_change_gate, adapt_cap,
-         cam_t, cam_up, cam_cov, cam_floor2, cam_gate, cam_hold_ns):
+         cam_t, cam_up, cam_cov, cam_floor2, cam_gate, cam_hold_ns, tilt_rate_gate):
     n = t_ns.shape[0]
     Rs = np.zeros((n, 3, 3))
     bs = np.zeros((n, 3))
-    Ps = np.zeros((n, 6, 6))
+    Ps = np.zeros((n, 6, 6))  # the (attitude, gyro bias) block: the accelerometer bias is a nuisance state
+    bas = np.zeros((n, 3))
     R = R0.copy()  # updated in place by _propagate
-    b = b0.copy()
+    b = b0.copy()  # gyro bias (0:3) and accelerometer bias (3:6)
     P = P0.copy()
     pre_on = False
     R_clone = np.eye(3)
@@ -446,6 +477,8 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
     Sig = np.zeros((3, 3))  # gyro-noise covariance of the relative rotation since the pair opened
     P0b = np.zeros((3, 3))  # Cov(attitude, bias) and Cov(bias) when the pair opened
     Pbb0 = np.zeros((3, 3))
+    Pab0 = np.zeros((3, 3))  # Cov(accel bias, gyro bias) when the pair opened
+    L = np.zeros((3, 3))
     m = flow_t0.shape[0]
     j = 0  # the flow pair being waited for (opened when pre_on)
     n_flow_used = 0
@@ -466,7 +499,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
     pend_zr_var = 0.0
     R_pend = np.eye(3)
     S = np.zeros((8, 3, 3))
-    H = np.zeros((3, 6))
+    H = np.zeros((3, 9))
     adapt_acc = np.array([1.0, 0.0, 0.0, 1.0])  # EMA of NIS/dof, sum of scales, count (_adapt_noise)
     fw_ring = np.zeros((CHANGE_WINDOWS, 3))  # the last windows' specific-force directions (world frame)
     ring_i = 0
@@ -479,7 +512,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
     FV = np.zeros((3, 3))
     FSi = np.zeros((3, 3))
     FS = np.zeros((3, 3))
-    FC = np.zeros((6, 3))
+    FC = np.zeros((9, 3))
     # Camera tilt measurements (world up in the body frame at cam_t) wait like gravity's.
     mc = cam_t.shape[0]
     ci = 0
@@ -492,8 +525,9 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
     last_cam = t_ns[0] - cam_hold_ns - 1  # time of the last camera tilt update
     updates = np.zeros(n, np.int8)  # per sample: 1 gravity, 2 camera tilt, 4 zero rate, 8 flow
     Rs[0] = R
-    bs[0] = b
-    Ps[0] = P
+    bs[0] = b[0:3]
+    bas[0] = b[3:6]
+    Ps[0] = P[0:6, 0:6]
     for k in range(n - 1):
         ta = t_ns[k]
         tb = t_ns[k + 1]
@@ -515,7 +549,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
             if dt > 0:
                 wa = w_a + (w_b - w_a) * ((t_cur - ta) / span)
                 wb = w_a + (w_b - w_a) * ((t_evt - ta) / span)
-                R, P = _propagate(R, b, P, wa, wb, dt, q_ang, q_bias, pre_on, J, Sig, S)
+                R, P = _propagate(R, b, P, wa, wb, dt, q_ang[k + 1], q_bias, q_abias, pre_on, J, Sig, S, L)
             t_cur = t_evt
             if pre_on:
                 if flow_ok[j]:
@@ -533,6 +567,8 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
                         for c in range(3):
                             FC[r, c] = FV[r, c] + FJPJ[r, c] + Sig[r, c]
                             FC[3 + r, c] = FT[c, r]
+                            # Cov(dba, y) = Cov(dba0, db0) J^T (the accelerometer bias is constant over the pair).
+                            FC[6 + r, c] = Pab0[r, 0] * J[c, 0] + Pab0[r, 1] * J[c, 1] + Pab0[r, 2] * J[c, 2]
                     for r in range(3):
                         for c in range(3):
                             FS[r, c] = 0.5 * (FJPJ[r, c] + FJPJ[c, r] + Sig[r, c] + Sig[c, r]
@@ -566,6 +602,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
                 R_clone[:, :] = R
                 P0b[:, :] = P[0:3, 3:6]
                 Pbb0[:, :] = P[3:6, 3:6]
+                Pab0[:, :] = P[6:9, 3:6]
                 J[:, :] = 0.0
                 Sig[:, :] = 0.0
                 pre_on = True
@@ -573,7 +610,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
         dt = (tb - t_cur) * 1e-9
         if dt > 0:
             wa = w_a + (w_b - w_a) * ((t_cur - ta) / span)
-            R, P = _propagate(R, b, P, wa, w_b, dt, q_ang, q_bias, pre_on, J, Sig, S)
+            R, P = _propagate(R, b, P, wa, w_b, dt, q_ang[k + 1], q_bias, q_abias, pre_on, J, Sig, S, L)
         # Gravity from the accelerometer, when the body is close to unaccelerated; zero rate when still.
         if use_accel:
             acc_sum += accel[k + 1]
@@ -589,7 +626,11 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
                 pend_zr_var = q_white / max(dtw, 1e-6)
                 pend_zr = True
             fn = np.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
-            wn = np.sqrt(np.sum((w_b - b) ** 2))
+            # The rate that matters is the tilt's (world x, y): a turn about the vertical (a yaw spin in
+            # a hover) leaves gravity where it was, and it is what makes the accelerometer bias seen
+            # (the bias turns with the body, gravity does not).
+            ww = R @ (w_b - b[0:3])
+            wn = np.sqrt(ww[0] * ww[0] + ww[1] * ww[1]) if tilt_rate_gate else np.sqrt(np.sum((w_b - b[0:3]) ** 2))
             # Gravity is fixed in the world: a specific-force direction that moved in the world frame
             # since the last window (the body's rotation taken out by the gyro) is an acceleration.
             f_dir = f / fn
@@ -606,7 +647,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
             # carries every acceleration); at rest the specific force is gravity itself.
             camera_holds = still_n < acc_n and tb - last_cam <= cam_hold_ns
             if abs(fn - GRAVITY) < accel_gate_g * GRAVITY and wn < accel_gate_rate and steady and not camera_holds:
-                pend_f[:] = f_dir
+                pend_f[:] = f  # the mean specific force: its bias is removed when it is applied
                 R_pend[:, :] = R
                 pend_acc = True
             acc_sum[:] = 0.0
@@ -615,7 +656,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
             acc_n = 0
         while ci < mc and cam_t[ci] <= tb:
             # Rotated from its instant to the step's end by the gyro (the two are < 1 step apart).
-            dRc = _exp((w_b - b) * ((tb - cam_t[ci]) * 1e-9))
+            dRc = _exp((w_b - b[0:3]) * ((tb - cam_t[ci]) * 1e-9))
             cam_f[:] = dRc.T @ cam_up[ci]
             cam_C[:, :] = dRc.T @ cam_cov[ci] @ dRc
             R_pend_cam[:, :] = R
@@ -628,9 +669,10 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, flow_t0, flow_t1, flow_r,
                 cam_gate, counts, updates, k + 1, tb, last_cam)
             pend_acc = pend_zr = pend_cam = False
         Rs[k + 1] = R
-        bs[k + 1] = b
-        Ps[k + 1] = P
-    return (Rs, bs, Ps, n_flow_used, n_flow_rejected, counts[1], counts[0],
+        bs[k + 1] = b[0:3]
+        bas[k + 1] = b[3:6]
+        Ps[k + 1] = P[0:6, 0:6]
+    return (Rs, bs, Ps, bas, n_flow_used, n_flow_rejected, counts[1], counts[0],
             adapt_acc[1] / adapt_acc[2] if adapt_acc[2] > 0 else 1.0,
             adapt_flow[1] / adapt_flow[2] if adapt_flow[2] > 0 else 1.0, adapt_acc[3], adapt_flow[3],
             counts[2], counts[3], updates)
@@ -652,6 +694,7 @@ class FilterOutput:
     camera_tilt_used: int = 0  # tilt updates from the camera (the ground's normal)
     camera_tilt_rejected: int = 0
     updates: np.ndarray | None = None  # per sample: bit 1 gravity, 2 camera tilt, 4 zero rate, 8 flow
+    accel_bias: np.ndarray | None = None  # (n, 3) the accelerometer bias estimate [m/s^2], body frame
 
 
 def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.ndarray, b0: np.ndarray,
@@ -668,11 +711,21 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
     cam = camera_tilt_events(flow) if config.use_camera_tilt else None
     if cam is None:
         cam = (np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)))
-    Rs, bs, Ps, fu, fr, au, zu, sa, sf, ma, mf, cu, cr, upd = _run(
+    # The angle noise of each step (the one ending at sample k): N at rest, N in motion elsewhere.
+    q_step = np.full(t_ns.size, float(noise.white**2))
+    if noise.white_in_motion is not None and noise.white_in_motion > noise.white:
+        q_step[~np.asarray(still, bool)] = float(noise.white_in_motion**2)
+    # The accelerometer bias joins the state with its prior (uncorrelated with the rest), or is held
+    # at zero (prior and walk zero) when not estimated.
+    P9 = np.zeros((9, 9))
+    P9[0:6, 0:6] = P0
+    est_ba = bool(config.estimate_accel_bias and config.use_accel)
+    P9[6:9, 6:9] = np.eye(3) * (config.accel_bias_sd**2 if est_ba else 0.0)
+    b9 = np.concatenate([np.asarray(b0, dtype=np.float64), np.zeros(3)])
+    Rs, bs, Ps, bas, fu, fr, au, zu, sa, sf, ma, mf, cu, cr, upd = _run(
         np.ascontiguousarray(t_ns, dtype=np.int64), np.ascontiguousarray(gyro, dtype=np.float64),
         np.ascontiguousarray(accel, dtype=np.float64), np.ascontiguousarray(R0, dtype=np.float64),
-        np.ascontiguousarray(b0, dtype=np.float64), np.ascontiguousarray(P0, dtype=np.float64),
-        float(noise.white**2), float(noise.bias_psd),
+        b9, P9, q_step, float(noise.bias_psd), float(config.accel_bias_walk**2 if est_ba else 0.0),
         np.ascontiguousarray(flow["t0_ns"][order], dtype=np.int64), np.ascontiguousarray(flow["t1_ns"][order], dtype=np.int64),
         np.ascontiguousarray(flow["rotvec"][order], dtype=np.float64), np.ascontiguousarray(flow["cov"][order], dtype=np.float64),
         np.ascontiguousarray(flow["ok"][order], dtype=np.bool_),
@@ -686,9 +739,10 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         float(config.accel_change_gate_rad), float(config.adapt_cap),
         np.ascontiguousarray(cam[0], dtype=np.int64), np.ascontiguousarray(cam[1], dtype=np.float64),
         np.ascontiguousarray(cam[2], dtype=np.float64), float(config.camera_tilt_floor_rad**2),
-        float(config.camera_tilt_gate), int(config.camera_supersedes_gravity_s * 1e9))
+        float(config.camera_tilt_gate), int(config.camera_supersedes_gravity_s * 1e9),
+        bool(config.gate_tilt_rate_only))
     return FilterOutput(Rs, bs, Ps, int(fu), int(fr), int(au), int(zu), float(sa), float(sf), float(ma), float(mf),
-                        int(cu), int(cr), upd)
+                        int(cu), int(cr), upd, bas)
 
 
 def camera_tilt_events(flow: dict | None) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:

@@ -11,6 +11,7 @@ from scipy.ndimage import uniform_filter1d
 from scipy.spatial.transform import Rotation
 
 from pipeline.calib.static_segments import static_segments
+from pipeline.calib.vibration import gyro_white_in_motion
 from pipeline.estimation.ahrs import AhrsConfig, run_ahrs
 from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, run_filter
 from pipeline.estimation.smoother import combine_two_filters, run_backward
@@ -181,13 +182,19 @@ def filter_setup(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, noise: G
     if note:
         init.notes.append(note)
         noise = dataclasses.replace(noise, warmup_psd=psd)
+    still = motionless_mask(t_ns, segs)
+    vib = gyro_white_in_motion(t_ns, gyro, ~still)
+    if vib is not None and float(vib.white.max()) > noise.white:
+        # The largest axis: the filter's angle noise is isotropic, and too little of it trusts the
+        # gyro over the flow and gravity.
+        noise = dataclasses.replace(noise, white_in_motion=float(vib.white.max()))
     # Without a motionless start the first second's accelerometer carries the motion's accelerations
     # (tilt sigma 10 deg) and the gyro's turn-on bias is unknown (2 deg/s, a consumer part's spread).
     still_start = init.static_s > 0
     tilt_sd = np.radians(1.0 if still_start else NO_STILL_TILT_DEG)
     bias_sd = max(noise.bias_instability, 1e-4) if still_start else max(noise.bias_instability, NO_STILL_BIAS_RAD_S)
     yaw_sd = np.radians(1.0 if truth_q0 is not None else 180.0)
-    return FilterSetup(segs, motionless_mask(t_ns, segs), init, noise, initial_covariance(init.R0, tilt_sd, yaw_sd, bias_sd),
+    return FilterSetup(segs, still, init, noise, initial_covariance(init.R0, tilt_sd, yaw_sd, bias_sd),
                        tilt_sd, bias_sd)
 
 

@@ -58,8 +58,23 @@ class FlowConfig:
     # for a whole climb. The bias is added to the covariance; beyond max_zoom the pair is flagged.
     zoom_error_deg: float = 1.0
     max_zoom: float = 0.03
+    # Translation (u = t/d, the fit's) trades with the rotation about the axes across the optical axis
+    # (a small tilt and a small shift move the image alike; the plane's perspective separates them only
+    # partly): errors of ~0.5 deg x |u| a pair were measured in forward flight, the same sign for a
+    # whole leg, which the filter would integrate as gyro bias. This much times |u| is added to the
+    # variance of those two axes for the filter (after the quality flags, which judge the fit alone):
+    # where the vehicle translates, tilt comes from gravity and the ground's normal, and the flow
+    # keeps the heading (about the optical axis, which the ambiguity leaves alone).
+    translation_error_deg: float = 6.0
     smooth_translation: bool = False  # prior: t/d changes little between pairs (lags when accelerating)
     normal_sigma_deg: float = 3.0  # trust in the tilt prior (gyro drift since the still start)
+    # The keyframes' measured ground normals correct the tilt prior of the next frames for this long
+    # [s], trusted to normal_sigma_measured_deg. Every degree of error in the prior's normal leaks
+    # into the pair's rotation in proportion to the translation (u = t/d: in a 2 %-a-frame climb a
+    # 1-deg error is 0.01 deg a pair, the same way for the whole climb; in forward flight the same
+    # into yaw), which chained pairs then integrate as if it were gyro bias.
+    measured_normal_hold_s: float = 3.0
+    normal_sigma_measured_deg: float = 0.5
     time_offset: str | float = "auto"  # "auto" (estimate), "camchain", or seconds
     # Rotation and ground normal over keyframe baselines (pipeline.vision.keyframe); None: not measured.
     keyframe: KeyframeConfig | None = field(default_factory=KeyframeConfig)
@@ -140,6 +155,7 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
     prev_img = None
     u_prev = None
     essential_wait = 0  # frames before the essential-matrix fallback may be tried again
+    down_w, down_t = None, None  # the latest measured ground normal, in the tilt prior's world frame
     for i, (t_cam, img) in enumerate(frames):
         predict = None
         prior_c = None
@@ -156,10 +172,14 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
             img_m = img
         step = tracker.step(img_m, predict)
         if step is not None:
-            n_prior = tilt.ground_normal_cam(prev_t + shift_ns) if tilt is not None else None
+            measured = down_t is not None and (prev_t - down_t) * 1e-9 <= cfg.measured_normal_hold_s
+            if not measured:
+                down_w = None
+            n_prior = tilt.ground_normal_cam(prev_t + shift_ns, down_w) if tilt is not None else None
+            n_sigma = cfg.normal_sigma_measured_deg if measured else cfg.normal_sigma_deg
             motionless = still is not None and _inside(still, prev_t + shift_ns, t_cam + shift_ns)
             fr = rotation_from_flow(step.prev, step.cur, model.K, model.dist, prior_c, u_prev=u_prev,
-                                    normal_prior=n_prior, normal_sigma_rad=np.radians(cfg.normal_sigma_deg),
+                                    normal_prior=n_prior, normal_sigma_rad=np.radians(n_sigma),
                                     try_essential=essential_wait == 0, motionless=motionless)
             # The fallback costs ~10 ms; where it did not beat the plane, wait before trying again.
             if essential_wait:
@@ -181,6 +201,13 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
                                                                                   kcfg.min_common):
                         kms.append(_keyframe_pair(key[1], key[3][a], t_cam, step.cur[b], model, gyro, tilt,
                                                   shift_ns, kcfg))
+                        km = kms[-1][2]
+                        if km.ok and tilt is not None:
+                            # Averaged with the last one (the staggered keyframes give one every
+                            # 0.25 s, each good to ~0.1-0.2 deg).
+                            d = tilt.to_world(t_cam + shift_ns, km.normal_c1)
+                            d = d if down_w is None else d + down_w
+                            down_w, down_t = d / np.linalg.norm(d), t_cam
                     else:
                         still_open.append(key)
                 keys = still_open
@@ -234,6 +261,9 @@ def finish_flow(rows: list[tuple[int, int, object]], model: CameraModel, gyro: G
     method = [r[2].method for r in rows]
 
     ok, reason = _quality(cfg, method, tracks, inliers, resid, cov)
+    u_norm = np.array([np.linalg.norm(r[2].u) if r[2].u is not None else 0.0 for r in rows], dtype=np.float64)
+    across = R_bc @ np.diag([1.0, 1.0, 0.0]) @ R_bc.T  # the camera's x and y axes, in the body frame
+    cov = cov + (np.radians(cfg.translation_error_deg) * u_norm)[:, None, None] ** 2 * across[None]
     for j in np.nonzero(ok & (zoom > cfg.max_zoom))[0]:
         ok[j] = False
         reason[j] = f"zooming {100 * zoom[j]:.1f} % a frame (climb or descent near the ground)"

@@ -76,6 +76,17 @@ class TiltPrior:
     R_wb0: np.ndarray
     R_body_cam: np.ndarray
 
-    def ground_normal_cam(self, t_ns: int) -> np.ndarray:
-        R_wb = self.R_wb0 @ quat_to_matrix(self.gyro.at(np.array([t_ns]))[0])
-        return self.R_body_cam.T @ R_wb.T @ np.array([0.0, 0.0, -1.0])
+    def _R_wc(self, t_ns: int) -> np.ndarray:
+        return self.R_wb0 @ quat_to_matrix(self.gyro.at(np.array([t_ns]))[0]) @ self.R_body_cam
+
+    def ground_normal_cam(self, t_ns: int, down_w: np.ndarray | None = None) -> np.ndarray:
+        """The ground's normal in the camera frame at ``t_ns``; ``down_w``: down as measured earlier
+        in this prior's world frame (:meth:`to_world`) instead of its own (0, 0, -1)."""
+        d = np.array([0.0, 0.0, -1.0]) if down_w is None else down_w
+        return self._R_wc(t_ns).T @ d
+
+    def to_world(self, t_ns: int, n_cam: np.ndarray) -> np.ndarray:
+        """A direction measured in the camera frame at ``t_ns``, in this prior's world frame. A ground
+        normal measured by the camera lands a little off (0, 0, -1) by the prior's own tilt error,
+        which changes slowly: so it corrects the prior for the next few seconds' frames."""
+        return self._R_wc(t_ns) @ n_cam

@@ -32,6 +32,7 @@ class TrackerConfig:
     fb_threshold_px: float = 1.0
     border_px: int = 8
     lk_iterations: int = 10
+    lk_epsilon_px: float = 0.01  # Lucas-Kanade stops when its step is below this
     retry_frames: int = 10  # after a detection that found little, wait this many frames before the next
     grid: tuple[int, int] = (4, 3)  # coverage cells across x and y
     min_coverage: float = 0.75  # re-detect when fewer of the cells than this hold a track
@@ -121,7 +122,7 @@ class KltTracker:
             self._img = img
             return TrackStep(np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2)), detected)
         prev = self._pts.reshape(-1, 1, 2)
-        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.lk_iterations, 0.01)
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.lk_iterations, cfg.lk_epsilon_px)
         win = (cfg.window, cfg.window)
         if predict is not None:
             guess = np.asarray(predict(self._pts), np.float32).reshape(-1, 1, 2)

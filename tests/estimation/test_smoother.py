@@ -63,7 +63,9 @@ def test_precise_flow_for_ten_minutes_keeps_the_covariance_positive_definite():
 def test_backward_pass_and_the_smoother_on_a_known_motion():
     t, gyro, accel, R, flow = _record(60.0)
     P0 = np.diag([np.radians(1.0) ** 2] * 3 + [0.02**2] * 3)
-    for cfg, limit in ((FilterConfig(use_flow=False), None), (FilterConfig(), 0.15)):
+    # With flow each pass is within 0.15 deg (0.20 allowed: the filters estimate an accelerometer
+    # bias too, which this record has none of, so gravity pins the tilt only once turns separate them).
+    for cfg, limit in ((FilterConfig(use_flow=False), None), (FilterConfig(), 0.20)):
         fwd = run_filter(t, gyro, accel, R[0].as_matrix(), np.zeros(3), P0, NOISE, cfg, flow)
         bwd = run_backward(t, gyro, accel, R[-1].as_matrix(), np.zeros(3), P0, NOISE, cfg, flow)
         sm = combine_two_filters(fwd, bwd, cfg.accel_tilt_floor_rad)
@@ -90,3 +92,39 @@ def test_a_warm_up_drift_at_the_still_start_raises_the_bias_noise():
         assert (psd > 0) == expect and (note is not None) == expect
         if expect:
             assert "still start" in note and np.isclose(psd, rate[0] ** 2 * WARMUP_TIME_S, rtol=0.2)
+
+
+def _hover_with_a_turn(accel_bias: np.ndarray, seed: int = 4):
+    """A level IMU at 200 Hz: 10 s still, a full turn about the vertical at 0.5 rad/s, then still."""
+    rng = np.random.default_rng(seed)
+    n = 200 * 60
+    t = (np.arange(n) * 5_000_000).astype(np.int64)
+    ts = t * 1e-9
+    rate = np.where((ts >= 10.0) & (ts < 10.0 + 2 * np.pi / 0.5), 0.5, 0.0)
+    w = np.column_stack([np.zeros(n), np.zeros(n), rate])
+    R = Rotation.from_quat(integrate_gyro(np.array([1.0, 0, 0, 0]), t, w), scalar_first=True)
+    gyro = w + BIAS + rng.normal(0, NOISE.white * np.sqrt(200.0), (n, 3))
+    accel = R.inv().apply([0, 0, 9.80665]) + accel_bias + rng.normal(0, 0.02, (n, 3))
+    return t, gyro, accel, R, ts < 10.0
+
+
+def test_a_turn_in_a_hover_shows_the_accelerometer_bias_and_gravity_then_gives_the_true_vertical():
+    """Gravity measures the vertical plus the accelerometer bias across it; a turn about the vertical
+    turns the bias with the body but not gravity, so the filter's bias state separates them (gravity
+    is used through the turn: the rate gate looks at the tilt's rate only)."""
+    ba = np.array([0.08, -0.06, 0.02])  # 0.57 deg of tilt if read as gravity
+    t, gyro, accel, R, still = _hover_with_a_turn(ba)
+    P0 = np.diag([np.radians(1.0) ** 2] * 3 + [1e-6] * 3)
+    b0 = gyro[still].mean(axis=0)
+    tilt = {}
+    for estimate in (True, False):
+        out = run_filter(t, gyro, accel, R[0].as_matrix(), b0, P0, NOISE,
+                         FilterConfig(use_flow=False, estimate_accel_bias=estimate), None, still)
+        up_est = out.R[:, 2, :]  # world up in body axes (third row of R)
+        up_true = R.inv().apply([0, 0, 1.0])
+        late = t * 1e-9 > 30.0
+        tilt[estimate] = float(np.degrees(np.sqrt(np.mean(np.sum(np.cross(up_est, up_true)[late] ** 2, axis=1)))))
+        if estimate:
+            np.testing.assert_allclose(out.accel_bias[-1, :2], ba[:2], atol=0.015)
+    assert tilt[False] > 0.4  # gravity alone reads the bias as tilt
+    assert tilt[True] < 0.15, tilt

@@ -76,3 +76,38 @@ def test_a_scene_that_is_not_one_plane_and_a_slope_are_flagged():
     p0, p1 = _views(slope, 25.0, R_c1c0, np.array([5.0, 0.0, 0.0]))
     m = keyframe_measurement(p0, p1, K, DIST, np.eye(3), n0, KeyframeConfig())
     assert not m.ok and m.reason.startswith("ground not level"), m.reason
+
+
+def test_a_measured_normal_carried_in_the_priors_world_frame_comes_back_in_the_camera_frame():
+    from pipeline.so3 import quat_from_rotvec
+    from pipeline.vision.gyro_prior import GyroAttitude, TiltPrior
+
+    t = (np.arange(100) * 10_000_000).astype(np.int64)
+    q = np.array([quat_from_rotvec(np.array([0.01, -0.02, 0.3]) * k / 100) for k in range(100)])
+    R_bc = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    prior = TiltPrior(GyroAttitude(t, q), np.eye(3), R_bc)
+    n = np.array([0.02, -0.01, 1.0]) / np.linalg.norm([0.02, -0.01, 1.0])
+    d_w = prior.to_world(int(t[40]), n)
+    np.testing.assert_allclose(prior.ground_normal_cam(int(t[40]), d_w), n, atol=1e-12)
+    # Without a measurement the prior's own down, (0, 0, -1) in its world frame.
+    np.testing.assert_allclose(prior.to_world(int(t[70]), prior.ground_normal_cam(int(t[70]))), [0, 0, -1.0], atol=1e-12)
+
+
+def test_translation_adds_variance_across_the_optical_axis_only():
+    from pipeline.vision.flow import CameraModel, FlowConfig, finish_flow
+    from pipeline.vision.rotation import FlowRotation
+
+    R_bc = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    model = CameraModel(np.array([[420.0, 0, 320], [0, 420.0, 240], [0, 0, 1]]), np.zeros(5), R_bc)
+    cov = np.eye(3) * np.radians(0.005) ** 2
+    rows = [(k * 50_000_000, (k + 1) * 50_000_000,
+             FlowRotation(np.eye(3), cov, 150, 150, 0.2, "homography", np.array([0.01 * (k % 2), 0.0, 0.0])), [])
+            for k in range(20)]
+    cfg = FlowConfig(keyframe=None, time_offset=0.0)
+    res = finish_flow(rows, model, None, cfg)
+    still, moving = res.cov[0], res.cov[1]
+    np.testing.assert_allclose(still, cfg.cov_scale * cov, rtol=1e-9)
+    extra = np.diag(moving - still)
+    np.testing.assert_allclose(extra[:2], (np.radians(cfg.translation_error_deg) * 0.01) ** 2, rtol=1e-9)
+    assert abs(extra[2]) < 1e-18  # the heading (about the optical axis, body z) keeps its variance
+    assert res.ok.all()
