@@ -28,7 +28,7 @@ import numba
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, _exp, _log, run_filter
+from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, _exp, _log, _mm3, _mm3T, run_filter
 
 
 UNKNOWN_HEADING_VAR = 1e4  # [rad^2]: no heading information (1e8 times a 1-deg variance)
@@ -71,63 +71,161 @@ def run_backward(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R_end: n
 
 
 @numba.njit(cache=True)
-def _relative_rotvecs(Ra, Rb):
-    """log(Ra^T Rb) for each sample (n, 3): scipy's Rotation costs ~1 us a sample for this."""
-    out = np.empty((Ra.shape[0], 3))
-    for k in range(Ra.shape[0]):
-        out[k] = _log(Ra[k].T @ Rb[k])
-    return out
+def _solve6(S, B, X):
+    """X = S^-1 B for a 6x6 S (Gaussian elimination with partial pivoting, on copies): the batched
+    numpy solve and the einsums around it cost ~5 us a sample, this loop a fraction of one."""
+    A = S.copy()
+    X[:, :] = B
+    for c in range(6):
+        p = c
+        for r in range(c + 1, 6):
+            if abs(A[r, c]) > abs(A[p, c]):
+                p = r
+        if p != c:
+            for j in range(6):
+                A[c, j], A[p, j] = A[p, j], A[c, j]
+                X[c, j], X[p, j] = X[p, j], X[c, j]
+        inv = 1.0 / A[c, c]
+        for r in range(6):
+            if r != c and A[r, c] != 0.0:
+                f = A[r, c] * inv
+                for j in range(6):
+                    A[r, j] -= f * A[c, j]
+                    X[r, j] -= f * X[c, j]
+    for r in range(6):
+        inv = 1.0 / A[r, r]
+        for j in range(6):
+            X[r, j] *= inv
 
 
 @numba.njit(cache=True)
-def _times_exp(R, v):
-    """R exp([v]x) for each sample."""
-    out = np.empty_like(R)
-    for k in range(R.shape[0]):
-        out[k] = R[k] @ _exp(v[k])
-    return out
+def _mm6(A, B, out, transpose_b):
+    """out = A @ B (or A @ B^T) for 6x6 arrays, without a BLAS call or an allocation."""
+    for i in range(6):
+        for j in range(6):
+            v = 0.0
+            if transpose_b:
+                for m in range(6):
+                    v += A[i, m] * B[j, m]
+            else:
+                for m in range(6):
+                    v += A[i, m] * B[m, j]
+            out[i, j] = v
+
+
+@numba.njit(cache=True)
+def _combine(Rf, bf, Pf, Rb, bb, Pb_in, tilt_floor2, keep_heading, unknown_heading_var):
+    n = Rf.shape[0]
+    R = np.empty_like(Rf)
+    bias = np.empty_like(bf)
+    P = np.empty_like(Pf)
+    d = np.empty(6)
+    Pb = np.empty((6, 6))
+    S = np.empty((6, 6))
+    X = np.empty((6, 6))
+    K = np.empty((6, 6))
+    IK = np.empty((6, 6))
+    T = np.empty((6, 6))
+    Pk = np.empty((6, 6))
+    T2 = np.empty((6, 6))
+    Pfk = np.empty((6, 6))
+    A3 = np.empty((3, 3))
+    B3 = np.empty((3, 3))
+    C3 = np.empty((3, 3))
+    for k in range(n):
+        for i in range(6):
+            for j in range(6):
+                Pfk[i, j] = Pf[k, i, j]
+        for i in range(3):
+            for j in range(3):
+                A3[i, j] = Rf[k, j, i]
+        _mm3(A3, Rb[k], B3)
+        r = _log(B3)
+        for i in range(3):
+            d[i] = r[i]
+            d[3 + i] = bb[k, i] - bf[k, i]
+        u = Rb[k, 2, :]  # world up in the backward body axes (third row of R_b)
+        for i in range(6):
+            for j in range(6):
+                Pb[i, j] = Pb_in[k, i, j]
+        for i in range(3):
+            for j in range(3):
+                Pb[i, j] += unknown_heading_var * u[i] * u[j]
+        for i in range(6):
+            for j in range(6):
+                S[i, j] = 0.5 * (Pf[k, i, j] + Pb[i, j] + Pf[k, j, i] + Pb[j, i])
+        _solve6(S, Pfk, X)  # X = S^-1 P_f, so K = P_f S^-1 = X^T (both symmetric)
+        for i in range(6):
+            for j in range(6):
+                K[i, j] = X[j, i]
+        if keep_heading:
+            # K' = M K with M removing the rotation about world up from the attitude rows.
+            for j in range(6):
+                proj = u[0] * K[0, j] + u[1] * K[1, j] + u[2] * K[2, j]
+                for i in range(3):
+                    K[i, j] -= u[i] * proj
+            # Joseph form: P = (I - K) P_f (I - K)^T + K P_b K^T.
+            for i in range(6):
+                for j in range(6):
+                    IK[i, j] = (1.0 if i == j else 0.0) - K[i, j]
+            _mm6(IK, Pfk, T, False)
+            _mm6(T, IK, Pk, True)
+            _mm6(K, Pb, T, False)
+            _mm6(T, K, T2, True)
+            for i in range(6):
+                for j in range(6):
+                    Pk[i, j] += T2[i, j]
+        else:
+            _mm6(K, Pfk, T, False)
+            for i in range(6):
+                for j in range(6):
+                    Pk[i, j] = Pfk[i, j] - T[i, j]
+        for i in range(6):
+            for j in range(6):
+                P[k, i, j] = 0.5 * (Pk[i, j] + Pk[j, i])
+        dx = np.zeros(6)
+        for i in range(6):
+            for j in range(6):
+                dx[i] += K[i, j] * d[j]
+        _mm3(Rf[k], _exp(dx[0:3]), A3)
+        R[k] = A3
+        for i in range(3):
+            bias[k, i] = bf[k, i] + dx[3 + i]
+        if tilt_floor2 > 0.0:
+            # World-frame tilt variances (rows 0, 1 of R P R^T) raised to the floor where below.
+            for i in range(3):
+                for j in range(3):
+                    C3[i, j] = P[k, i, j]
+            _mm3(A3, C3, B3)
+            _mm3T(B3, A3, C3)  # C3 = R P R^T
+            for w in range(2):
+                add = tilt_floor2 - C3[w, w]
+                if add > 0.0:
+                    # P += R^T (add e_w e_w^T) R = add * outer(R[w, :], R[w, :])
+                    for i in range(3):
+                        for j in range(3):
+                            P[k, i, j] += add * A3[w, i] * A3[w, j]
+    return R, bias, P
 
 
 def combine_two_filters(fwd: FilterOutput, bwd: FilterOutput, tilt_floor_rad: float = 0.0,
                         keep_forward_heading: bool = True) -> FilterOutput:
     """The covariance-weighted combination of a forward and a backward estimate at every sample.
     ``tilt_floor_rad``: the filters' floor on the tilt sigma (FilterConfig.accel_tilt_floor_rad), an
-    error common to both passes that their combination cannot average away: kept in the result."""
-    d = np.concatenate([_relative_rotvecs(np.ascontiguousarray(fwd.R), np.ascontiguousarray(bwd.R)),
-                        bwd.bias - fwd.bias], axis=1)
-    # The backward pass's heading is the forward's end heading carried back by the gyro and the flow:
-    # no heading information of its own. Its variance about world up (u = R_b^T e_z in its body axes)
-    # is made effectively infinite, so that the combination takes roll, pitch and bias from both
-    # passes and heading from the forward (corrected only through its correlation with the bias).
-    u = bwd.R[:, 2, :]  # third row of R_b = R_b^T e_z
-    Pb = bwd.P.copy()
-    Pb[:, 0:3, 0:3] += UNKNOWN_HEADING_VAR * np.einsum("ni,nj->nij", u, u)
-    S = fwd.P + Pb
-    S = 0.5 * (S + np.swapaxes(S, 1, 2))
-    # K = P_f S^-1, computed as (S^-1 P_f)^T since both are symmetric.
-    K = np.swapaxes(np.linalg.solve(S, fwd.P), 1, 2)
-    if keep_forward_heading:
-        # The optimal gain still moves the heading through its forward correlation with the bias;
-        # that correlation is a linearisation of many seconds of turns and it moved the heading the
-        # wrong way (smoothed heading errors 1.5-2x the forward's on the simulated kinds). The heading
-        # row is taken out of the gain (K' = M K, M removing the rotation about world up) and the
-        # covariance follows the gain actually used (Joseph form, valid for any gain).
-        M = np.tile(np.eye(6), (u.shape[0], 1, 1))
-        M[:, 0:3, 0:3] -= np.einsum("ni,nj->nij", u, u)
-        K = M @ K
-        I_K = np.eye(6)[None] - K
-        P = I_K @ fwd.P @ np.swapaxes(I_K, 1, 2) + K @ Pb @ np.swapaxes(K, 1, 2)
-    else:
-        P = fwd.P - K @ fwd.P
-    dx = np.einsum("nij,nj->ni", K, d)
-    P = 0.5 * (P + np.swapaxes(P, 1, 2))
-    R = _times_exp(np.ascontiguousarray(fwd.R), np.ascontiguousarray(dx[:, 0:3]))
-    if tilt_floor_rad > 0:
-        Pw = R @ P[:, 0:3, 0:3] @ np.swapaxes(R, 1, 2)
-        D = np.zeros_like(Pw)
-        for i in range(2):
-            D[:, i, i] = np.maximum(tilt_floor_rad**2 - Pw[:, i, i], 0.0)
-        P[:, 0:3, 0:3] += np.swapaxes(R, 1, 2) @ D @ R
-    return FilterOutput(R, fwd.bias + dx[:, 3:6], P, fwd.flow_used + bwd.flow_used,
+    error common to both passes that their combination cannot average away: kept in the result.
+
+    The backward pass's heading is the forward's end heading carried back by the gyro and the flow:
+    no heading information of its own. Its variance about world up (u = R_b^T e_z in its body axes)
+    is made effectively infinite, so that the combination takes roll, pitch and bias from both
+    passes and heading from the forward (corrected only through its correlation with the bias).
+    With ``keep_forward_heading`` the gain's heading row is taken out too: the optimal gain still
+    moves the heading through its forward correlation with the bias, a linearisation of many seconds
+    of turns that moved it the wrong way (smoothed heading errors 1.5-2x the forward's on the
+    simulated kinds); the covariance then follows the gain actually used (Joseph form, valid for any
+    gain). One numba loop over the samples (6x6 algebra each)."""
+    c = np.ascontiguousarray
+    R, bias, P = _combine(c(fwd.R), c(fwd.bias), c(fwd.P), c(bwd.R), c(bwd.bias), c(bwd.P),
+                          float(tilt_floor_rad**2), bool(keep_forward_heading), float(UNKNOWN_HEADING_VAR))
+    return FilterOutput(R, bias, P, fwd.flow_used + bwd.flow_used,
                         fwd.flow_rejected + bwd.flow_rejected, fwd.accel_used + bwd.accel_used,
                         fwd.zero_rate_used + bwd.zero_rate_used)
