@@ -211,10 +211,10 @@ def _propagate(R, b, P, w0, w1, dt, q_ang, q_bias, q_abias, pre_on, J, Sig, S, L
     flow pair is open (``pre_on``) the relative rotation's bias Jacobian J and its noise covariance
     Sig are pre-integrated with the same step. ``S`` is scratch space (8, 3, 3): the loop allocates nothing.
     """
-    phi = np.empty(3)
+    dR, Jr, A, Bm, M, Nn, T1, T2 = S[0], S[1], S[2], S[3], S[4], S[5], S[6], S[7]
+    phi = L[0]  # scratch row: overwritten by the attitude-accel-bias block below, after its last use
     for i in range(3):
         phi[i] = (0.5 * (w0[i] + w1[i]) - b[i]) * dt
-    dR, Jr, A, Bm, M, Nn, T1, T2 = S[0], S[1], S[2], S[3], S[4], S[5], S[6], S[7]
     _exp_jr_into(phi, dR, Jr)
     _mm3(R, dR, T1)
     for r in range(3):
