@@ -20,6 +20,10 @@ from pipeline.so3 import rotvec_to_matrix as _exp
 
 
 
+#: The F distribution's 99 % point for 3-5 extra parameters over a few hundred residuals.
+F_TRANSLATION_1PCT = 3.0
+
+
 @dataclass(frozen=True)
 class FlowRotation:
     R_c0c1: np.ndarray  # camera at t1 relative to camera at t0 (p_c0 = R_c0c1 p_c1 + ...)
@@ -105,7 +109,7 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
                        R_c0c1_prior: np.ndarray | None, ransac_px: float = 1.0, min_points: int = 12,
                        u_prev: np.ndarray | None = None, normal_prior: np.ndarray | None = None,
                        normal_sigma_rad: float = np.radians(3.0), try_essential: bool = True,
-                       motionless: bool = False) -> FlowRotation:
+                       motionless: bool = False, test_translation: bool = True) -> FlowRotation:
     """R_c0c1 from pixel tracks ``pts0`` -> ``pts1`` (n, 2), camera model K / dist, gyro prior.
 
     ``motionless`` (the IMU says the vehicle is still over the pair): the translation is zero, so only
@@ -163,8 +167,22 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
         u = (Hn - R10) @ nrm
     if motionless:
         u = np.zeros(3)
+    R10_h = R10
     R10, u, nrm, cov, rms = refine_planar(R10, u, nrm, X0, x1[inl], u_prior=prior, pixel_sigma=0.3 / f,
                                           n_prior=npr, rotation_only=motionless)
+    if test_translation and not motionless and inl.sum() > 20:
+        # Is the translation there at all? A pure rotation explains the tracks of a camera that does
+        # not move (a vehicle on the ground with its motors running, which the IMU's still detector
+        # misses for the vibration) as well as the full plane fit does, and without the free
+        # translation that trades with the rotation. F-test of the rotation-only fit against the full
+        # one (5 or 3 more parameters) at 1 %.
+        k_full = 8 if np.linalg.norm(u) > 1e-4 else 6
+        dof_f = 2 * int(inl.sum()) - k_full
+        R10_r, _, _, cov_r, rms_r = refine_planar(R10_h, np.zeros(3), nrm, X0, x1[inl], pixel_sigma=0.3 / f,
+                                                  rotation_only=True, iterations=2)
+        rss_f, rss_r = rms**2 * dof_f, rms_r**2 * (dof_f + k_full - 3)
+        if rss_f > 0 and (rss_r - rss_f) / (k_full - 3) / (rss_f / dof_f) < F_TRANSLATION_1PCT:
+            R10, u, cov, rms = R10_r, np.zeros(3), cov_r, rms_r
     method = "homography"
     inlier_ratio = inl.mean()
     # Parallax: the flow left after removing the prior's rotation. Without it the essential matrix is

@@ -88,3 +88,24 @@ def test_every_encoding_decodes_to_grey(encoding):
     assert out.shape == (h, w) and out.dtype == np.uint8
     if encoding in ("mono8", "rgb8", "bgr8", "rgba8", "bgra8", "png", "yuv422"):
         assert np.abs(out.astype(int) - grey).max() <= 1
+
+
+def test_a_camera_that_does_not_translate_is_fitted_as_a_pure_rotation_and_one_that_does_is_not():
+    """The F-test on the translation: tracks of a camera that only turns (a vehicle on the ground with
+    its motors on, which the IMU does not call still) are fitted as a pure rotation, more accurately
+    than the free plane fit, whose translation trades with the rotation; a translating camera keeps
+    its translation."""
+    rng = np.random.default_rng(5)
+    err = {True: [], False: []}
+    for _ in range(40):
+        u0, u1, R10 = planar_pair(rng, rng.normal(0, 0.2, 3), t=(0.0, 0.0, 0.0), noise_px=0.2)
+        for test in (True, False):
+            fr = rotation_from_flow(u0, u1, K, DIST, R10.T, test_translation=test)
+            err[test].append(np.degrees(np.linalg.norm(matrix_to_rotvec(R10 @ fr.R_c0c1))))
+            if test:
+                assert np.all(fr.u == 0.0)
+    assert np.median(err[True]) < 0.5 * np.median(err[False]), (np.median(err[True]), np.median(err[False]))
+    u0, u1, R10 = planar_pair(rng, (0.3, -0.2, 0.5), t=(0.25, 0.0, 0.02), noise_px=0.2)
+    fr = rotation_from_flow(u0, u1, K, DIST, R10.T)
+    assert np.linalg.norm(fr.u) > 1e-3
+    assert np.degrees(np.linalg.norm(matrix_to_rotvec(R10 @ fr.R_c0c1))) < 0.05
