@@ -80,14 +80,48 @@ def refine_planar(R10: np.ndarray, u: np.ndarray, n: np.ndarray, x0: np.ndarray,
             extra.append((nn - n_prior[0]) * (pixel_sigma / n_prior[1]))
         return np.concatenate([r, *extra]) if extra else r
 
+    def jacobian(p):
+        """d residual / d p at p, analytic (the rotation perturbed on the left, as the update applies
+        it): a numerical Jacobian cost k + 1 residual evaluations a pair, a fifth of the flow's time."""
+        R = _exp(p[:3]) @ R10
+        uu = u + p[3:6]
+        a = ang + p[6:8] if k == 8 else ang
+        nn = _normal_from_angles(a)
+        Rx = x0 @ R.T
+        q = Rx + np.outer(x0 @ nn, uu)
+        w = 1.0 / q[:, 2]
+        zero = np.zeros_like(w)
+        Dx = np.column_stack([w, zero, -q[:, 0] * w * w])  # d(q0 / q2) / dq
+        Dy = np.column_stack([zero, w, -q[:, 1] * w * w])
+        rows = []
+        for D in (Dx, Dy):
+            cols = [np.cross(Rx, D)]  # d q = dtheta x (R x0): d proj / d dtheta = (R x0) x D
+            if k > 3:
+                cols.append(D * (x0 @ nn)[:, None])  # d q / d u = (n . x0) I
+            if k == 8:
+                dn = np.array([[np.cos(a[0]) * np.cos(a[1]), -np.sin(a[0]) * np.sin(a[1])],
+                               [np.cos(a[0]) * np.sin(a[1]), np.sin(a[0]) * np.cos(a[1])],
+                               [-np.sin(a[0]), 0.0]])
+                cols.append((D @ uu)[:, None] * (x0 @ dn))  # d q / d angle_j = u (dn_j . x0)
+            rows.append(np.hstack(cols))
+        Jp = np.empty((2 * x0.shape[0], k))
+        Jp[0::2], Jp[1::2] = rows
+        extra = []
+        if u_prior is not None and k > 3:
+            E = np.zeros((3, k))
+            E[:, 3:6] = np.eye(3) * (pixel_sigma / u_prior[1])
+            extra.append(E)
+        if n_prior is not None and k == 8:
+            E = np.zeros((3, k))
+            E[:, 6:8] = dn * (pixel_sigma / n_prior[1])
+            extra.append(E)
+        return np.vstack([Jp, *extra]) if extra else Jp
+
     p = np.zeros(8)
-    J = np.zeros((residual(p).size, k))
+    J = None
     for _ in range(iterations):
         r0 = residual(p)
-        for j in range(k):
-            e = np.zeros(8)
-            e[j] = 1e-7
-            J[:, j] = (residual(p + e) - r0) / 1e-7
+        J = jacobian(p)
         JTJ = J.T @ J
         step = np.linalg.lstsq(JTJ + 1e-12 * np.trace(JTJ) / k * np.eye(k), -J.T @ r0, rcond=None)[0]
         p[:k] = p[:k] + step
