@@ -204,12 +204,15 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
     R10_h = R10
     R10, u, nrm, cov, rms = refine_planar(R10, u, nrm, X0, x1[inl], u_prior=prior, pixel_sigma=0.3 / f,
                                           n_prior=npr, rotation_only=motionless)
-    if test_translation and not motionless and inl.sum() > 20:
+    if test_translation and not motionless and inl.sum() > 20 and np.linalg.norm(u) * f < 2.0:
         # Is the translation there at all? A pure rotation explains the tracks of a camera that does
         # not move (a vehicle on the ground with its motors running, which the IMU's still detector
         # misses for the vibration) as well as the full plane fit does, and without the free
         # translation that trades with the rotation. F-test of the rotation-only fit against the full
-        # one (5 or 3 more parameters) at 1 %.
+        # one (5 or 3 more parameters) at 1 %. A translation that moves the image by 2 px or more is
+        # significant for any track count and noise this fit sees, and is not tested (the cost); below
+        # that it is (a free fit's t/d is that noisy 0.3 m over grass: at 0.5 px the lawn's p99 rose
+        # from 0.044-0.047 to 0.046-0.049 deg).
         k_full = 8 if np.linalg.norm(u) > 1e-4 else 6
         dof_f = 2 * int(inl.sum()) - k_full
         R10_r, _, _, cov_r, rms_r = refine_planar(R10_h, np.zeros(3), nrm, X0, x1[inl], pixel_sigma=0.3 / f,
