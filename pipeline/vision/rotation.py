@@ -160,12 +160,18 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
     # Forward-backward-checked tracks are nearly all inliers: with 90 % of them, 50 RANSAC draws of
     # four fail to find a clean sample with probability 1e-17.
     H, mask = cv2.findHomography(x0, x1, cv2.RANSAC, ransac_px / f, maxIters=50, confidence=0.99)
-    if H is None:
+    if H is None or not np.all(np.isfinite(H)):
         return none
     inl = mask.ravel().astype(bool)
     if inl.sum() < min_points:
         return FlowRotation(np.eye(3), np.full((3, 3), np.inf), n, int(inl.sum()), float("nan"), "none")
     count, Rs, ts, ns = cv2.decomposeHomographyMat(H, np.eye(3))
+    # A degenerate homography (tracks nearly on one line) can decompose into non-finite solutions:
+    # the pair is then unusable, not an error (seen once in 12 000 pairs of a 10-min flight).
+    finite = [i for i in range(count) if np.all(np.isfinite(Rs[i])) and np.all(np.isfinite(ts[i]))
+              and np.all(np.isfinite(ns[i]))]
+    if not finite:
+        return FlowRotation(np.eye(3), np.full((3, 3), np.inf), n, int(inl.sum()), float("nan"), "none")
     prior10 = np.eye(3) if R_c0c1_prior is None else R_c0c1_prior.T
     def score(i: int) -> float:
         # Angle between the solution and the prior, from the trace (cheaper than a rotation vector).
@@ -174,7 +180,7 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
             s += 0.05 * float(np.arccos(np.clip(ns[i].ravel() @ normal_prior, -1.0, 1.0)))
         return s
 
-    best = min(range(count), key=score)
+    best = min(finite, key=score)
     U, _, Vt = np.linalg.svd(Rs[best])  # nearly pure rotations decompose into not quite orthonormal R
     R10 = U @ Vt
     # decomposeHomographyMat scales H to unit second singular value: H = R + t n^T with d = 1.

@@ -109,3 +109,12 @@ def test_a_camera_that_does_not_translate_is_fitted_as_a_pure_rotation_and_one_t
     fr = rotation_from_flow(u0, u1, K, DIST, R10.T)
     assert np.linalg.norm(fr.u) > 1e-3
     assert np.degrees(np.linalg.norm(matrix_to_rotvec(R10 @ fr.R_c0c1))) < 0.05
+
+
+def test_tracks_on_one_line_give_an_unusable_pair_not_an_error():
+    """A degenerate homography (every track on one line: a road's edge, a power line) can come out
+    of RANSAC non-finite or decompose into non-finite solutions; the pair is flagged, nothing raises."""
+    x = np.linspace(50, 600, 60)
+    for p0 in (np.column_stack([x, 0.5 * x + 20]), np.column_stack([x, np.full(60, 240.0)])):
+        fr = rotation_from_flow(p0, p0 + [0.6, 0.3], K, np.zeros(5), None)  # no distortion: truly on a line
+        assert fr.method == "none" and np.isinf(fr.cov).all()
