@@ -118,7 +118,7 @@ def _predictor(model: CameraModel, R_c0c1: np.ndarray) -> Callable[[np.ndarray],
 def gain_matched(prev: np.ndarray, cur: np.ndarray) -> np.ndarray:
     """``cur`` scaled to ``prev``'s mean brightness: Lucas-Kanade assumes constant brightness and an
     auto-exposure step would bias it."""
-    m0, m1 = float(prev.mean()), float(cur.mean())
+    m0, m1 = cv2.mean(prev)[0], cv2.mean(cur)[0]  # 10x numpy's mean of a uint8 image
     if m1 <= 1.0 or abs(m0 / m1 - 1.0) < 0.02:
         return cur
     return cv2.convertScaleAbs(cur, alpha=m0 / m1)

@@ -95,7 +95,9 @@ def refine_planar(R10: np.ndarray, u: np.ndarray, n: np.ndarray, x0: np.ndarray,
         Dy = np.column_stack([zero, w, -q[:, 1] * w * w])
         rows = []
         for D in (Dx, Dy):
-            cols = [np.cross(Rx, D)]  # d q = dtheta x (R x0): d proj / d dtheta = (R x0) x D
+            # d q = dtheta x (R x0): d proj / d dtheta = (R x0) x D (written out: np.cross costs 3x this)
+            cols = [np.column_stack([Rx[:, 1] * D[:, 2] - Rx[:, 2] * D[:, 1], Rx[:, 2] * D[:, 0] - Rx[:, 0] * D[:, 2],
+                                     Rx[:, 0] * D[:, 1] - Rx[:, 1] * D[:, 0]])]
             if k > 3:
                 cols.append(D * (x0 @ nn)[:, None])  # d q / d u = (n . x0) I
             if k == 8:
