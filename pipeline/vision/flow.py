@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from pipeline.so3 import matrix_to_rotvec, quat_from_rotvec, quat_to_matrix
+from pipeline.so3 import matrix_to_rotvec
 from pipeline.vision.keyframe import KeyframeConfig, KeyframeMeasurement, keyframe_measurement
 from pipeline.vision.gyro_prior import GyroAttitude, TiltPrior
 from pipeline.vision.rotation import rotation_from_flow
@@ -163,8 +163,7 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
             t0 = prev_t + shift_ns
             t1 = t_cam + shift_ns
             if gyro.covers(np.array([t0, t1])).all():
-                r_b = gyro.relative(np.array([t0]), np.array([t1]))[0]
-                prior_c = R_bc.T @ quat_to_matrix(quat_from_rotvec(r_b)) @ R_bc
+                prior_c = R_bc.T @ gyro.relative_matrix(t0, t1) @ R_bc
                 predict = _predictor(model, prior_c)
         if prev_img is not None:
             img_m = gain_matched(prev_img, img)
@@ -234,8 +233,7 @@ def _keyframe_pair(t_key: int, key_pts: np.ndarray, t_cam: int, cur: np.ndarray,
     R_bc = model.R_body_cam
     prior = np.eye(3)
     if gyro is not None and gyro.covers(np.array([t_key + shift_ns, t_cam + shift_ns])).all():
-        r_b = gyro.relative(np.array([t_key + shift_ns]), np.array([t_cam + shift_ns]))[0]
-        prior = R_bc.T @ quat_to_matrix(quat_from_rotvec(r_b)) @ R_bc
+        prior = R_bc.T @ gyro.relative_matrix(t_key + shift_ns, t_cam + shift_ns) @ R_bc
     n_prior = tilt.ground_normal_cam(t_cam + shift_ns) if tilt is not None else None
     return t_key, t_cam, keyframe_measurement(key_pts, cur, model.K, model.dist, prior, n_prior, kcfg)
 

@@ -44,6 +44,12 @@ class GyroAttitude:
         """Rotation vectors of R_b0b1 (body at t1 relative to body at t0), (n, 3) [rad]."""
         return quat_to_rotvec(quat_multiply(quat_conjugate(self.at(t0_ns)), self.at(t1_ns)))
 
+    def relative_matrix(self, t0_ns: int, t1_ns: int) -> np.ndarray:
+        """R_b0b1 as a matrix for one pair of times (the flow's per-frame prior: one conversion, not
+        three through a rotation vector)."""
+        q = quat_multiply(quat_conjugate(self.at(np.array([t0_ns]))), self.at(np.array([t1_ns])))
+        return quat_to_matrix(q)[0]
+
 
 def static_bias(t_ns: np.ndarray, gyro: np.ndarray, seconds: float = 2.0) -> np.ndarray:
     """Mean gyro over the first ``seconds`` when the vehicle looks still there, else zero."""
