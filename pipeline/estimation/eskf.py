@@ -65,6 +65,11 @@ class GyroNoise:
     white_in_motion: float | None = None
 
     @property
+    def white_moving(self) -> float:
+        """The white noise the filter uses outside the motionless segments: N in motion, never below N."""
+        return max(self.white, self.white_in_motion or 0.0)
+
+    @property
     def allan_bias_psd(self) -> float:
         """Random-walk PSD of the bias from the Allan terms [rad^2/s^3]: K^2 plus the GM's 2 sigma^2 / T."""
         sigma = 0.664 * self.bias_instability / 0.618
@@ -349,14 +354,21 @@ def _update(R, b, P, y, H, Rm, gate):
 
 @numba.njit(cache=True)
 def _tilt_floor(R, P, floor2):
-    """Raise the world-x/y (tilt) variance of the attitude error to floor2 where it is below."""
-    Pw = R @ np.ascontiguousarray(P[0:3, 0:3]) @ R.T
-    D = np.zeros((3, 3))
-    for i in range(2):
-        if Pw[i, i] < floor2:
-            D[i, i] = floor2 - Pw[i, i]
-    if D[0, 0] > 0.0 or D[1, 1] > 0.0:
-        P[0:3, 0:3] += R.T @ D @ R
+    """Raise the world-x/y (tilt) variance of the attitude error (body frame, P[0:3, 0:3] of any state
+    size) to floor2 where it is below: P += R^T D R, D the shortfall of (R P R^T)'s first two
+    diagonal terms. Written out (no allocation): the smoother applies it at every sample."""
+    add = np.zeros(2)
+    for w in range(2):
+        v = 0.0  # (R P R^T)[w, w] = R[w, :] P R[w, :]^T
+        for i in range(3):
+            for j in range(3):
+                v += R[w, i] * P[i, j] * R[w, j]
+        add[w] = max(floor2 - v, 0.0)
+    for w in range(2):
+        if add[w] > 0.0:
+            for i in range(3):
+                for j in range(3):
+                    P[i, j] += add[w] * R[w, i] * R[w, j]
     return P
 
 
@@ -716,8 +728,7 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         cam = (np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)))
     # The angle noise of each step (the one ending at sample k): N at rest, N in motion elsewhere.
     q_step = np.full(t_ns.size, float(noise.white**2))
-    if noise.white_in_motion is not None and noise.white_in_motion > noise.white:
-        q_step[~np.asarray(still, bool)] = float(noise.white_in_motion**2)
+    q_step[~np.asarray(still, bool)] = float(noise.white_moving**2)
     # The accelerometer bias joins the state with its prior (uncorrelated with the rest), or is held
     # at zero (prior and walk zero) when not estimated.
     P9 = np.zeros((9, 9))

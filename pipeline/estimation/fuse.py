@@ -337,7 +337,7 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                          "max_noise_scale": {"accel": round(res.accel_noise_scale_max, 3),
                                              "flow": round(res.flow_noise_scale_max, 3)},
                          # What the filter took the gyro's white noise to be at rest and in motion.
-                         "gyro_white_rad_s_sqrt_hz": {"at_rest": noise.white, "in_motion": max(noise.white, noise.white_in_motion or 0.0)}}
+                         "gyro_white_rad_s_sqrt_hz": {"at_rest": noise.white, "in_motion": noise.white_moving}}
         if res.accel_bias is not None and cfg.estimate_accel_bias:
             info["fused"]["accel_bias_m_s2"] = {"end": [round(float(v), 4) for v in res.accel_bias[-1]],
                                                 "frame": "body (FLU)"}

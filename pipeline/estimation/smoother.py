@@ -28,7 +28,7 @@ import numba
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, _exp, _log, _mm3, _mm3T, run_filter
+from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, _exp, _log, _mm3, _tilt_floor, run_filter
 
 
 UNKNOWN_HEADING_VAR = 1e4  # [rad^2]: no heading information (1e8 times a 1-deg variance)
@@ -131,7 +131,6 @@ def _combine(Rf, bf, Pf, Rb, bb, Pb_in, tilt_floor2, keep_heading, unknown_headi
     Pfk = np.empty((6, 6))
     A3 = np.empty((3, 3))
     B3 = np.empty((3, 3))
-    C3 = np.empty((3, 3))
     for k in range(n):
         for i in range(6):
             for j in range(6):
@@ -192,19 +191,7 @@ def _combine(Rf, bf, Pf, Rb, bb, Pb_in, tilt_floor2, keep_heading, unknown_headi
         for i in range(3):
             bias[k, i] = bf[k, i] + dx[3 + i]
         if tilt_floor2 > 0.0:
-            # World-frame tilt variances (rows 0, 1 of R P R^T) raised to the floor where below.
-            for i in range(3):
-                for j in range(3):
-                    C3[i, j] = P[k, i, j]
-            _mm3(A3, C3, B3)
-            _mm3T(B3, A3, C3)  # C3 = R P R^T
-            for w in range(2):
-                add = tilt_floor2 - C3[w, w]
-                if add > 0.0:
-                    # P += R^T (add e_w e_w^T) R = add * outer(R[w, :], R[w, :])
-                    for i in range(3):
-                        for j in range(3):
-                            P[k, i, j] += add * A3[w, i] * A3[w, j]
+            _tilt_floor(A3, P[k], tilt_floor2)  # the filters' floor, kept in the combination
     return R, bias, P
 
 
