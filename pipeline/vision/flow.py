@@ -251,7 +251,10 @@ def finish_flow(rows: list[tuple[int, int, object]], model: CameraModel, gyro: G
     rotvec = rot_c @ R_bc.T  # body frame: R_b0b1 = R_bc R_c0c1 R_bc^T, so r_b = R_bc r_c
     with np.errstate(invalid="ignore"):  # failed fits carry an infinite covariance on purpose
         cov = cfg.cov_scale * np.array([R_bc @ r[2].cov @ R_bc.T for r in rows]).reshape(n, 3, 3)
-    zoom = np.array([abs(r[2].u[2]) if r[2].u is not None else 0.0 for r in rows], dtype=np.float64)
+    # Each fit's t/d (camera frame; zero where the fit has none): its z part is the zoom, its size the
+    # translation that trades with the rotation.
+    u = np.array([r[2].u if r[2].u is not None else np.zeros(3) for r in rows], dtype=np.float64).reshape(n, 3)
+    zoom = np.abs(u[:, 2])
     cov = cov + (np.radians(cfg.zoom_error_deg) * zoom)[:, None, None] ** 2 * np.eye(3)[None]
     tracks = np.array([r[2].tracks for r in rows], dtype=np.int64)
     inliers = np.array([r[2].inliers for r in rows], dtype=np.int64)
@@ -259,9 +262,8 @@ def finish_flow(rows: list[tuple[int, int, object]], model: CameraModel, gyro: G
     method = [r[2].method for r in rows]
 
     ok, reason = _quality(cfg, method, tracks, inliers, resid, cov)
-    u_norm = np.array([np.linalg.norm(r[2].u) if r[2].u is not None else 0.0 for r in rows], dtype=np.float64)
     across = R_bc @ np.diag([1.0, 1.0, 0.0]) @ R_bc.T  # the camera's x and y axes, in the body frame
-    cov = cov + (np.radians(cfg.translation_error_deg) * u_norm)[:, None, None] ** 2 * across[None]
+    cov = cov + (np.radians(cfg.translation_error_deg) * np.linalg.norm(u, axis=1))[:, None, None] ** 2 * across[None]
     for j in np.nonzero(ok & (zoom > cfg.max_zoom))[0]:
         ok[j] = False
         reason[j] = f"zooming {100 * zoom[j]:.1f} % a frame (climb or descent near the ground)"

@@ -37,6 +37,7 @@ import cv2
 import numpy as np
 
 from pipeline.so3 import rotvec_to_matrix as _exp
+from pipeline.vision.rotation import rotation_angle, translation_for_normal
 
 
 @dataclass(frozen=True)
@@ -160,7 +161,7 @@ def keyframe_measurement(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist
     n_prior0 = None if normal_prior_c1 is None else prior10.T @ normal_prior_c1
 
     def score(i: int) -> float:
-        s = float(np.arccos(np.clip((np.trace(Rs[i] @ prior10.T) - 1.0) / 2.0, -1.0, 1.0)))
+        s = rotation_angle(Rs[i], prior10)
         if np.linalg.norm(ns[i]) > 0.5:
             ref = n_prior0 if n_prior0 is not None else np.array([0.0, 0.0, 1.0])  # a downward camera
             s += float(np.arccos(np.clip(abs(ns[i].ravel() @ ref), -1.0, 1.0)))
@@ -174,10 +175,7 @@ def keyframe_measurement(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist
     with_normal = bool(np.linalg.norm(n0) > 0.5 and np.linalg.norm(u) >= 0.5 * config.min_parallax)
     if not with_normal:
         n0 = n_prior0 if n_prior0 is not None else np.array([0.0, 0.0, 1.0])
-        Hn = H / np.linalg.svd(H, compute_uv=False)[1]
-        if np.trace(Hn @ R10.T) < 0:
-            Hn = -Hn
-        u = (Hn - R10) @ n0
+        u = translation_for_normal(H, R10, n0)
     elif n0[2] < 0:  # the plane is in front of the camera: its normal (towards it) has z > 0
         u, n0 = -u, -n0
     X0 = np.column_stack([x0[inl], np.ones(int(inl.sum()))])

@@ -52,6 +52,31 @@ def _project(R10: np.ndarray, u: np.ndarray, n: np.ndarray, x0: np.ndarray) -> n
     return p[:, :2] / p[:, 2:3]
 
 
+def rotation_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    """Angle between two rotation matrices [rad], from the trace (cheaper than a rotation vector): how
+    a homography's solution is compared with the gyro's prior."""
+    return float(np.arccos(np.clip((np.trace(Ra @ Rb.T) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def translation_for_normal(H: np.ndarray, R10: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """u = t/d of the plane homography ``H`` ~ R10 + u n^T for a given unit normal ``n``: H scaled to
+    unit second singular value (d = 1, as cv2.decomposeHomographyMat scales it), its sign that of R10,
+    then u = (H - R10) n."""
+    Hn = H / np.linalg.svd(H, compute_uv=False)[1]
+    if np.trace(Hn @ R10.T) < 0:
+        Hn = -Hn
+    return (Hn - R10) @ n
+
+
+def planar_parameters(u: np.ndarray, rotation_only: bool = False) -> int:
+    """How many parameters :func:`refine_planar` fits from the start ``u``: rotation only (3, u held at
+    zero: a motionless camera has no translation), rotation and u (6: with (almost) no translation the
+    plane's normal is unobservable), or rotation, u and the normal's two angles (8)."""
+    if rotation_only:
+        return 3
+    return 8 if np.linalg.norm(u) > 1e-4 else 6
+
+
 def refine_planar(R10: np.ndarray, u: np.ndarray, n: np.ndarray, x0: np.ndarray, x1: np.ndarray,
                   iterations: int = 1, u_prior: tuple[np.ndarray, float] | None = None,
                   pixel_sigma: float = 1e-4, n_prior: tuple[np.ndarray, float] | None = None,
@@ -61,9 +86,7 @@ def refine_planar(R10: np.ndarray, u: np.ndarray, n: np.ndarray, x0: np.ndarray,
     With (almost) no translation the plane's normal is unobservable: then only (dtheta, u) are refined.
     """
     ang = _angles_from_normal(n)
-    k = 8 if np.linalg.norm(u) > 1e-4 else 6
-    if rotation_only:
-        k = 3  # u held (at zero: a motionless camera has no translation)
+    k = planar_parameters(u, rotation_only)
 
     def residual(p):
         nn = _normal_from_angles(ang + p[6:8]) if k == 8 else _normal_from_angles(ang)
@@ -165,19 +188,19 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
     if H is None or not np.all(np.isfinite(H)):
         return none
     inl = mask.ravel().astype(bool)
+    unusable = FlowRotation(np.eye(3), np.full((3, 3), np.inf), n, int(inl.sum()), float("nan"), "none")
     if inl.sum() < min_points:
-        return FlowRotation(np.eye(3), np.full((3, 3), np.inf), n, int(inl.sum()), float("nan"), "none")
+        return unusable
     count, Rs, ts, ns = cv2.decomposeHomographyMat(H, np.eye(3))
     # A degenerate homography (tracks nearly on one line) can decompose into non-finite solutions:
     # the pair is then unusable, not an error (seen once in 12 000 pairs of a 10-min flight).
     finite = [i for i in range(count) if np.all(np.isfinite(Rs[i])) and np.all(np.isfinite(ts[i]))
               and np.all(np.isfinite(ns[i]))]
     if not finite:
-        return FlowRotation(np.eye(3), np.full((3, 3), np.inf), n, int(inl.sum()), float("nan"), "none")
+        return unusable
     prior10 = np.eye(3) if R_c0c1_prior is None else R_c0c1_prior.T
     def score(i: int) -> float:
-        # Angle between the solution and the prior, from the trace (cheaper than a rotation vector).
-        s = float(np.arccos(np.clip((np.trace(Rs[i] @ prior10.T) - 1.0) / 2.0, -1.0, 1.0)))
+        s = rotation_angle(Rs[i], prior10)
         if normal_prior is not None:
             s += 0.05 * float(np.arccos(np.clip(ns[i].ravel() @ normal_prior, -1.0, 1.0)))
         return s
@@ -203,10 +226,7 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
         npr = (normal_prior, normal_sigma_rad)
         # Re-express t/d for the prior's normal (H = R + u n^T is fixed: u n^T ~ u' n_prior^T).
         nrm = normal_prior.copy()
-        Hn = H / np.linalg.svd(H, compute_uv=False)[1]
-        if np.trace(Hn @ R10.T) < 0:
-            Hn = -Hn
-        u = (Hn - R10) @ nrm
+        u = translation_for_normal(H, R10, nrm)
     if motionless:
         u = np.zeros(3)
     R10_h = R10
@@ -221,7 +241,7 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
         # significant for any track count and noise this fit sees, and is not tested (the cost); below
         # that it is (a free fit's t/d is that noisy 0.3 m over grass: at 0.5 px the lawn's p99 rose
         # from 0.044-0.047 to 0.046-0.049 deg).
-        k_full = 8 if np.linalg.norm(u) > 1e-4 else 6
+        k_full = planar_parameters(u)
         dof_f = 2 * int(inl.sum()) - k_full
         R10_r, _, _, cov_r, rms_r = refine_planar(R10_h, np.zeros(3), nrm, X0, x1[inl], pixel_sigma=0.3 / f,
                                                   rotation_only=True, iterations=2)
