@@ -1,4 +1,4 @@
-"""Persistent sparse tracks: corners followed frame to frame by pyramidal Lucas-Kanade.
+"""Sparse tracks: corners followed frame to frame by pyramidal Lucas-Kanade.
 
 Corners (Shi-Tomasi) are detected when the live tracks run low, away from existing ones, and when
 the tracks no longer cover the image: a climb (the image zooms out) or a turn herds the surviving
@@ -8,6 +8,16 @@ detected in the empty ones. Each
 step starts Lucas-Kanade from a predicted position (the gyro's rotation mapped through the camera
 model, when given), so a small window and one pyramid level suffice even in fast turns; a
 forward-backward check drops tracks that do not come back to where they started.
+
+Tracks are renewed by age. Lucas-Kanade follows the texture of its whole window, not the point it
+started on: where the image rotates or zooms, each step's error moves the tracked point a little
+off its feature, and under rotation that offset becomes an error of the same sign in every later
+step (a point an offset r from the texture it follows moves by (R - I) r too much). On the
+simulated flights tracks kept for minutes (from the still start, through the climb) under-turned
+a 360-deg hover turn by 0.37 deg (-0.1 %); renewed after 1.5 s, by 0.03 deg, and the median pair
+error fell from 0.0045 to 0.0030 deg (lawn 0.0088 to 0.0070). The renewal is by cohorts, the oldest
+every ``refresh_frames``, so that a keyframe never loses all its tracks at once; it costs one
+goodFeaturesToTrack every 10 frames.
 """
 
 from __future__ import annotations
@@ -36,6 +46,13 @@ class TrackerConfig:
     retry_frames: int = 10  # after a detection that found little, wait this many frames before the next
     grid: tuple[int, int] = (4, 3)  # coverage cells across x and y
     min_coverage: float = 0.75  # re-detect when fewer of the cells than this hold a track
+    # Every refresh_frames the oldest cohort of tracks is replaced by new corners, so that none lives
+    # longer than max_age_frames (refresh_frames 0: tracks live until lost): 1.5 s at 20 fps, in
+    # three cohorts. Nine simulated flights, fused total RMSE summed: 3.8 deg at 1.5 s, 4.0-4.6 at
+    # 2-3 s, 5.2 for tracks kept until lost. A keyframe's baseline then often ends early (its
+    # tracks renewed): 0.5-1 s, with as many ground normals as before.
+    max_age_frames: int = 30
+    refresh_frames: int = 10
 
 
 @dataclass
@@ -54,10 +71,14 @@ class KltTracker:
     _img: np.ndarray | None = None
     _pts: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
     _ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    _cohort: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # renewal each track was born in
     _next_id: int = 0
     _cooldown: int = 0
+    _frame: int = 0  # frames given to step
+    _renewal: int = 0  # renewals so far
 
     def _detect(self, img: np.ndarray) -> int:
+        """Add corners of ``img`` away from the live tracks, to the newest cohort."""
         cfg = self.config
         want = cfg.max_tracks - self._pts.shape[0]
         if want <= 0:
@@ -71,8 +92,15 @@ class KltTracker:
         if new is None:
             return 0
         new = new.reshape(-1, 2).astype(np.float32)
+        cohort = np.full(new.shape[0], self._renewal, np.int64)
+        if cfg.refresh_frames and self._pts.shape[0] == 0:
+            # A first detection (or one after every track was lost) is spread over the cohorts, as
+            # if its corners had been found one renewal apart: otherwise they would all be renewed
+            # together, and every keyframe open then would lose all its tracks at once.
+            cohort -= np.arange(new.shape[0]) % self._cohorts
         self._pts = np.vstack([self._pts, new])
         self._ids = np.concatenate([self._ids, np.arange(self._next_id, self._next_id + new.shape[0])])
+        self._cohort = np.concatenate([self._cohort, cohort])
         self._next_id += new.shape[0]
         return int(new.shape[0])
 
@@ -98,22 +126,38 @@ class KltTracker:
         starts = np.searchsorted(sc, sc, side="left")
         keep = np.zeros(cells.size, bool)
         keep[order[np.arange(sc.size) - starts < cap]] = True
-        self._pts, self._ids = self._pts[keep], self._ids[keep]
+        self._keep(keep)
+
+    def _keep(self, keep: np.ndarray) -> None:
+        self._pts, self._ids, self._cohort = self._pts[keep], self._ids[keep], self._cohort[keep]
+
+    @property
+    def _cohorts(self) -> int:
+        return max(self.config.max_age_frames // max(self.config.refresh_frames, 1), 1)
 
     def step(self, img: np.ndarray, predict=None) -> TrackStep | None:
         """Track into ``img``; ``predict(points) -> points`` gives starting positions (or None)."""
         cfg = self.config
+        self._frame += 1
         if self._img is None:
             self._img = img
             self._detect(img)
             return None
         detected = 0
         self._cooldown = max(self._cooldown - 1, 0)
+        if cfg.refresh_frames and self._frame % cfg.refresh_frames == 0:
+            # The oldest cohort makes way for new corners (whatever the cooldown says): no track
+            # lives longer than max_age_frames, and each renewal replaces about one cohort's share.
+            self._renewal += 1
+            old = self._cohort <= self._renewal - self._cohorts
+            if old.any():
+                self._keep(~old)
+                detected = self._detect(self._img)
         sparse = self._pts.shape[0] < cfg.min_tracks
         if self._cooldown == 0 and (sparse or self._covered(self._img.shape) < cfg.min_coverage):
             if not sparse:
                 self._thin(self._img.shape)
-            detected = self._detect(self._img)
+            detected += self._detect(self._img)
             if self._pts.shape[0] < cfg.min_tracks or self._covered(self._img.shape) < cfg.min_coverage:
                 # Little texture here (ground too close, blur, a uniform patch): detection is the
                 # costly half of tracking, so do not retry on every frame.
@@ -147,10 +191,10 @@ class KltTracker:
         out = TrackStep(self._ids[good], self._pts[good].astype(np.float64), c[good].astype(np.float64), detected)
         self._pts = c[good].astype(np.float32)
         self._ids = self._ids[good]
+        self._cohort = self._cohort[good]
         self._img = img
         return out
 
     def drop(self, ids: np.ndarray) -> None:
         """Forget tracks found to be outliers (so they do not poison the next pairs)."""
-        keep = ~np.isin(self._ids, ids)
-        self._pts, self._ids = self._pts[keep], self._ids[keep]
+        self._keep(~np.isin(self._ids, ids))

@@ -1,0 +1,79 @@
+"""Tracks on rendered ground: renewal by age, and the rotation chained from them over a long turn."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.sim.camera import R_BODY_CAM_DOWN, CameraMount, FrameRenderer, PinholeCamera, make_ground_texture
+from pipeline.so3 import matrix_to_rotvec, quat_from_rotvec, quat_to_matrix
+from pipeline.vision.rotation import rotation_from_flow
+from pipeline.vision.tracker import KltTracker, TrackerConfig
+
+CAMERA = PinholeCamera(distortion=(-0.12, 0.05, 1e-4, -2e-4, 0.0))
+MOUNT = CameraMount(R_body_cam=R_BODY_CAM_DOWN.copy(), lever_arm_m=np.zeros(3))
+
+
+def _yaw(deg: float) -> np.ndarray:
+    return quat_to_matrix(quat_from_rotvec(np.array([0.0, 0.0, np.radians(deg)])))
+
+
+def _climb_then_turn(climb_frames: int = 60, turn_frames: int = 120, step_deg: float = 3.0):
+    """Body poses of a climb from 8 to 25 m (the image zooms out) and then a hover turn on the spot."""
+    poses = [(_yaw(0.0), np.array([3.0, 4.0, 8.0 + 17.0 * k / climb_frames])) for k in range(climb_frames)]
+    poses += [(_yaw(step_deg * k), np.array([3.0, 4.0, 25.0])) for k in range(turn_frames + 1)]
+    return poses
+
+
+@pytest.fixture(scope="module")
+def frames():
+    renderer = FrameRenderer(CAMERA, MOUNT, make_ground_texture(1024, 0.06, seed=3), noise_std=2.0)
+    rng = np.random.default_rng(0)
+    poses = _climb_then_turn()
+    return poses, [renderer.render(R, p, rng=rng) for R, p in poses]
+
+
+def _yaw_sum_error_deg(poses, images, config: TrackerConfig, first: int) -> float:
+    """Sum over the pairs from ``first`` on of (measured - true) yaw, the tracker fed every frame."""
+    tracker = KltTracker(config)
+    R_bc = MOUNT.R_body_cam
+    err = 0.0
+    for k, img in enumerate(images):
+        step = tracker.step(img)
+        if step is None or k <= first:
+            continue
+        true_c = R_bc.T @ (poses[k - 1][0].T @ poses[k][0]) @ R_bc
+        fr = rotation_from_flow(step.prev, step.cur, CAMERA.K, CAMERA.dist, true_c)
+        err += np.degrees(matrix_to_rotvec(R_bc @ fr.R_c0c1 @ R_bc.T)[2] - matrix_to_rotvec(poses[k - 1][0].T @ poses[k][0])[2])
+    return err
+
+
+def test_renewal_bounds_the_age_and_keeps_most_tracks_over_a_keyframe_baseline(frames):
+    _, images = frames
+    cfg = TrackerConfig()
+    tracker = KltTracker(cfg)
+    first_seen: dict[int, int] = {}
+    alive = []
+    for k, img in enumerate(images):
+        step = tracker.step(img)
+        if step is None:
+            continue
+        for i in step.ids:
+            first_seen.setdefault(int(i), k - 1)
+        alive.append(set(step.ids.tolist()))
+        assert max(k - first_seen[int(i)] for i in step.ids) <= cfg.max_age_frames
+        assert len(step.ids) >= cfg.min_tracks
+    # Renewal takes one of the three cohorts at a time: over half a keyframe baseline (10 frames) a
+    # keyframe keeps most of its tracks wherever it opens (the climb and the turn take a few more).
+    shares = [len(alive[k] & alive[k + 10]) / len(alive[k]) for k in range(len(alive) - 10)]
+    assert min(shares) >= 0.5 and np.median(shares) >= 0.6
+
+
+def test_tracks_renewed_by_age_do_not_under_turn_after_a_climb(frames):
+    poses, images = frames
+    # 360 deg of turn after the climb: tracks that lived through the zoom follow their windows'
+    # texture, not their corners, and under-turn; renewed ones stay on their features.
+    renewed = _yaw_sum_error_deg(poses, images, TrackerConfig(), first=60)
+    kept = _yaw_sum_error_deg(poses, images, TrackerConfig(refresh_frames=0), first=60)
+    assert abs(kept) > 0.25  # the effect this guards against (-0.36 deg here)
+    assert abs(renewed) < 0.15 and abs(renewed) < 0.4 * abs(kept)
