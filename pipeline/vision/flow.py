@@ -115,10 +115,11 @@ def _predictor(model: CameraModel, R_c0c1: np.ndarray) -> Callable[[np.ndarray],
     return predict
 
 
-def gain_matched(prev: np.ndarray, cur: np.ndarray) -> np.ndarray:
-    """``cur`` scaled to ``prev``'s mean brightness: Lucas-Kanade assumes constant brightness and an
-    auto-exposure step would bias it."""
-    m0, m1 = cv2.mean(prev)[0], cv2.mean(cur)[0]  # 10x numpy's mean of a uint8 image
+def gain_matched(prev_mean: float, cur: np.ndarray, cur_mean: float) -> np.ndarray:
+    """``cur`` (mean brightness ``cur_mean``) scaled to the previous frame's mean brightness:
+    Lucas-Kanade assumes constant brightness and an auto-exposure step would bias it. The means
+    are the caller's (cv2.mean, 10x numpy's on a uint8 image), each frame's computed once."""
+    m0, m1 = prev_mean, cur_mean
     if m1 <= 1.0 or abs(m0 / m1 - 1.0) < 0.02:
         return cur
     return cv2.convertScaleAbs(cur, alpha=m0 / m1)
@@ -153,6 +154,7 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
     keys: list[tuple] = []  # open keyframes, staggered: (frame index, t_cam, track ids, pixels)
     prev_t = None
     prev_img = None
+    prev_mean = 0.0
     u_prev = None
     essential_wait = 0  # frames before the essential-matrix fallback may be tried again
     down_w, down_t = None, None  # the latest measured ground normal, in the tilt prior's world frame
@@ -165,10 +167,8 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
             if gyro.covers(np.array([t0, t1])).all():
                 prior_c = R_bc.T @ gyro.relative_matrix(t0, t1) @ R_bc
                 predict = _predictor(model, prior_c)
-        if prev_img is not None:
-            img_m = gain_matched(prev_img, img)
-        else:
-            img_m = img
+        cur_mean = cv2.mean(img)[0]
+        img_m = gain_matched(prev_mean, img, cur_mean) if prev_img is not None else img
         step = tracker.step(img_m, predict)
         if step is not None:
             measured = down_t is not None and (prev_t - down_t) * 1e-9 <= cfg.measured_normal_hold_s
@@ -215,7 +215,7 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
                                                    >= kcfg.max_s / kcfg.staggered - 1e-6):
                     keys.append((i, t_cam, step.ids, step.cur))
             rows.append((prev_t, t_cam, fr, kms))
-        prev_t, prev_img = t_cam, img
+        prev_t, prev_img, prev_mean = t_cam, img, cur_mean
         if progress:
             progress(i)
     return rows

@@ -47,8 +47,8 @@ class GyroAttitude:
     def relative_matrix(self, t0_ns: int, t1_ns: int) -> np.ndarray:
         """R_b0b1 as a matrix for one pair of times (the flow's per-frame prior: one conversion, not
         three through a rotation vector)."""
-        q = quat_multiply(quat_conjugate(self.at(np.array([t0_ns]))), self.at(np.array([t1_ns])))
-        return quat_to_matrix(q)[0]
+        q0, q1 = self.at(np.array([t0_ns, t1_ns]))  # one lookup for both times
+        return quat_to_matrix(quat_multiply(quat_conjugate(q0[None]), q1[None]))[0]
 
 
 def static_bias(t_ns: np.ndarray, gyro: np.ndarray, seconds: float = 2.0) -> np.ndarray:
