@@ -58,6 +58,16 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     return R.reshape(q.shape[:-1] + (3, 3))
 
 
+def unit_quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """One unit quaternion (4,) to its rotation matrix, written out: the flow's per-frame priors
+    convert one quaternion at a time, where scipy's Rotation costs ~60 us a call and this ~3 us
+    (equal to rounding; the quaternion is normalised first, as scipy does)."""
+    w, x, y, z = np.asarray(q, dtype=np.float64) / np.sqrt(float(np.dot(q, q)))
+    return np.array([[1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
+                     [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)],
+                     [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)]])
+
+
 def quat_from_rotvec(v: np.ndarray) -> np.ndarray:
     """Exponential map: rotation vectors (..., 3) [rad] to quaternions (..., 4)."""
     v = np.asarray(v, dtype=np.float64)

@@ -247,7 +247,7 @@ def finish_flow(rows: list[tuple[int, int, object]], model: CameraModel, gyro: G
     n = len(rows)
     t0c = np.array([r[0] for r in rows], dtype=np.int64)
     t1c = np.array([r[1] for r in rows], dtype=np.int64)
-    rot_c = np.array([matrix_to_rotvec(r[2].R_c0c1) for r in rows]).reshape(n, 3)
+    rot_c = matrix_to_rotvec(np.array([r[2].R_c0c1 for r in rows]).reshape(n, 3, 3))  # one call for all
     rotvec = rot_c @ R_bc.T  # body frame: R_b0b1 = R_bc R_c0c1 R_bc^T, so r_b = R_bc r_c
     with np.errstate(invalid="ignore"):  # failed fits carry an infinite covariance on purpose
         cov = cfg.cov_scale * np.array([R_bc @ r[2].cov @ R_bc.T for r in rows]).reshape(n, 3, 3)
@@ -317,7 +317,7 @@ def _keyframe_table(kms: list, R_bc: np.ndarray, shift: int, gyro: GyroAttitude 
     t0 = np.array([k[0] for k in kms], dtype=np.int64) + shift
     t1 = np.array([k[1] for k in kms], dtype=np.int64) + shift
     ms: list[KeyframeMeasurement] = [k[2] for k in kms]
-    rot_c = np.array([matrix_to_rotvec(x.R_c0c1) for x in ms]).reshape(m, 3)
+    rot_c = matrix_to_rotvec(np.array([x.R_c0c1 for x in ms]).reshape(m, 3, 3))
     rotvec = rot_c @ R_bc.T
     with np.errstate(invalid="ignore"):
         cov = np.array([R_bc @ x.cov_rot @ R_bc.T for x in ms]).reshape(m, 3, 3)

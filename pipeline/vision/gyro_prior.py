@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.so3 import integrate_gyro, quat_conjugate, quat_multiply, quat_to_matrix, quat_to_rotvec
+from pipeline.so3 import integrate_gyro, quat_conjugate, quat_multiply, quat_to_rotvec, unit_quat_to_matrix
 
 
 @dataclass
@@ -48,7 +48,7 @@ class GyroAttitude:
         """R_b0b1 as a matrix for one pair of times (the flow's per-frame prior: one conversion, not
         three through a rotation vector)."""
         q0, q1 = self.at(np.array([t0_ns, t1_ns]))  # one lookup for both times
-        return quat_to_matrix(quat_multiply(quat_conjugate(q0[None]), q1[None]))[0]
+        return unit_quat_to_matrix(quat_multiply(quat_conjugate(q0), q1))
 
 
 def static_bias(t_ns: np.ndarray, gyro: np.ndarray, seconds: float = 2.0) -> np.ndarray:
@@ -83,7 +83,7 @@ class TiltPrior:
     R_body_cam: np.ndarray
 
     def _R_wc(self, t_ns: int) -> np.ndarray:
-        return self.R_wb0 @ quat_to_matrix(self.gyro.at(np.array([t_ns]))[0]) @ self.R_body_cam
+        return self.R_wb0 @ unit_quat_to_matrix(self.gyro.at(np.array([t_ns]))[0]) @ self.R_body_cam
 
     def ground_normal_cam(self, t_ns: int, down_w: np.ndarray | None = None) -> np.ndarray:
         """The ground's normal in the camera frame at ``t_ns``; ``down_w``: down as measured earlier

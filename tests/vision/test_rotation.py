@@ -118,3 +118,13 @@ def test_tracks_on_one_line_give_an_unusable_pair_not_an_error():
     for p0 in (np.column_stack([x, 0.5 * x + 20]), np.column_stack([x, np.full(60, 240.0)])):
         fr = rotation_from_flow(p0, p0 + [0.6, 0.3], K, np.zeros(5), None)  # no distortion: truly on a line
         assert fr.method == "none" and np.isinf(fr.cov).all()
+
+
+def test_the_written_out_quaternion_matrix_is_scipys():
+    from pipeline.so3 import unit_quat_to_matrix
+
+    q = np.random.default_rng(5).normal(size=(50, 4))
+    for qi in q:
+        assert np.allclose(unit_quat_to_matrix(qi), quat_to_matrix(qi / np.linalg.norm(qi)), atol=1e-14)
+    # A quarter turn about z takes x to y.
+    assert np.allclose(unit_quat_to_matrix(np.array([np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)])) @ [1, 0, 0], [0, 1, 0])
