@@ -93,14 +93,21 @@ def _residual(p: np.ndarray, R10: np.ndarray, u: np.ndarray, n: np.ndarray, B: n
 
 
 def _jacobian(k: int, R10, u, n, B, X0, x1) -> tuple[np.ndarray, np.ndarray]:
-    eps = 1e-7
-    r0 = _residual(np.zeros(8), R10, u, n, B, X0, x1)
-    J = np.empty((r0.size, k))
-    for j in range(k):
-        e = np.zeros(8)
-        e[j] = eps
-        J[:, j] = (_residual(e, R10, u, n, B, X0, x1) - r0) / eps
-    return r0, J
+    """Residual and its Jacobian at p = 0, analytic (as rotation.refine_planar's, with the normal in
+    its tangent plane: d nn / d p[6:8] = B at p = 0, B being orthogonal to n). Forward differences
+    cost k + 1 residual evaluations, a twentieth of the flow's time."""
+    Rx = X0 @ R10.T
+    q = Rx + np.outer(X0 @ n, u)
+    w = 1.0 / q[:, 2]
+    r0 = np.column_stack([q[:, 0] * w, q[:, 1] * w]) - x1
+    zero = np.zeros_like(w)
+    J = np.empty((2 * X0.shape[0], k))
+    for row, D in ((0, np.column_stack([w, zero, -q[:, 0] * w * w])), (1, np.column_stack([zero, w, -q[:, 1] * w * w]))):
+        cols = [np.cross(Rx, D), D * (X0 @ n)[:, None]]  # d q = dtheta x (R10 x0); d q / d u = (n . x0) I
+        if k == 8:
+            cols.append((D @ u)[:, None] * (X0 @ B))  # d q / d p_j = u (B_j . x0)
+        J[row::2] = np.hstack(cols)
+    return r0.ravel(), J
 
 
 def refine_normal(R10: np.ndarray, u: np.ndarray, n: np.ndarray, X0: np.ndarray, x1: np.ndarray,
