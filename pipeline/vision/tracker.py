@@ -14,7 +14,7 @@ started on: where the image rotates or zooms, each step's error moves the tracke
 off its feature, and under rotation that offset becomes an error of the same sign in every later
 step (a point an offset r from the texture it follows moves by (R - I) r too much). On the
 simulated flights tracks kept for minutes (from the still start, through the climb) under-turned
-a 360-deg hover turn by 0.37 deg (-0.1 %); renewed after 1.5 s, by 0.03 deg, and the median pair
+a 360-deg hover turn by 0.37 deg (-0.1 %); renewed after 1.5 s, by 0.05 deg, and the median pair
 error fell from 0.0045 to 0.0030 deg (lawn 0.0088 to 0.0070). The renewal is by cohorts, the oldest
 every ``refresh_frames``, so that a keyframe never loses all its tracks at once; it costs one
 goodFeaturesToTrack every 10 frames.
@@ -48,9 +48,9 @@ class TrackerConfig:
     min_coverage: float = 0.75  # re-detect when fewer of the cells than this hold a track
     # Every refresh_frames the oldest cohort of tracks is replaced by new corners, so that none lives
     # longer than max_age_frames (refresh_frames 0: tracks live until lost): 1.5 s at 20 fps, in
-    # three cohorts. Nine simulated flights, fused total RMSE summed: 3.8 deg at 1.5 s, 4.0-4.6 at
+    # three cohorts. Nine simulated flights, fused total RMSE summed: 3.8 deg at 1.5 s, 4.3-4.6 at
     # 2-3 s, 5.2 for tracks kept until lost. A keyframe's baseline then often ends early (its
-    # tracks renewed): 0.5-1 s, with as many ground normals as before.
+    # tracks renewed): 0.5-1 s, with somewhat fewer ground normals (115-206 a flight, 146-242 before).
     max_age_frames: int = 30
     refresh_frames: int = 10
 
