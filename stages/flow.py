@@ -152,7 +152,7 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
             cols[f"cov_{a_}{b_}"] = res.cov[:, i, j]
     cols |= {"tracks": res.tracks, "inliers": res.inliers, "residual_px": res.residual_px,
              "method": pa.array(res.method), "ok": res.ok, "reason": pa.array(res.reason),
-             "gyro_disagreement_deg": res.gyro_disagreement_deg}
+             "gyro_disagreement_deg": res.gyro_disagreement_deg, "flattened": res.flattened}
 
     summary = {
         "pairs": int(res.ok.size), "ok": int(res.ok.sum()), "keyframes": int(res.keyframes["ok"].size),
@@ -162,6 +162,7 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
         "time_offset_estimate_sigma_s": None if not np.isfinite(res.time_offset_sigma_s) else res.time_offset_sigma_s,
         "camera_yaml_timeshift_s": model.timeshift_s, "tilt_prior": tilt is not None,
         "undecodable_frames": len(undecodable),
+        "vignetting_log_coeffs": res.vignetting,  # per span: log V = a x^2 + b y^2 + c r^4 (pipeline.vision.vignetting)
         "frame": "body FLU; rotation vector of R_b0b1 (body at t1 relative to body at t0); times on the IMU clock",
     }
     write_table(pa.table(keyframe_columns(res.keyframes)), out / "keyframes.parquet", KEYFRAME_UNITS, metadata={

@@ -11,6 +11,7 @@ import numpy as np
 
 from pipeline.so3 import matrix_to_rotvec
 from pipeline.vision.keyframe import KeyframeConfig, KeyframeMeasurement, keyframe_measurement
+from pipeline.vision.vignetting import flat_field, vignetting_from_tracks
 from pipeline.vision.gyro_prior import GyroAttitude, TiltPrior
 from pipeline.vision.rotation import rotation_from_flow
 from pipeline.vision.time_offset import estimate_time_offset
@@ -37,6 +38,9 @@ class CameraModel:
 @dataclass
 class FlowConfig:
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    # The vignetting is measured from the tracks' brightness over the first frames of each span in
+    # which the image moves (pipeline.vision.vignetting), then the frames are flattened; 0: never.
+    vignetting_frames: int = 300
     min_inliers: int = 25
     min_inlier_ratio: float = 0.5
     max_residual_px: float = 1.0
@@ -101,6 +105,10 @@ class FlowResult:
     # Keyframe measurements (columns of keyframes.parquet: t0_ns, t1_ns, rotvec, cov, ok, reason, and
     # up, up_cov, up_ok, up_reason: world up in the body frame at t1 from the ground's normal).
     keyframes: dict | None = None
+    # The vignetting measured and flattened (pipeline.vision.vignetting): per pair whether its frames
+    # were flat, and each span's coefficients (a, b, c) of log V = a x^2 + b y^2 + c r^4.
+    flattened: np.ndarray | None = None
+    vignetting: list | None = None
 
 
 def _predictor(model: CameraModel, R_c0c1: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
@@ -155,6 +163,11 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
     prev_t = None
     prev_img = None
     prev_mean = 0.0
+    observing = cfg.vignetting_frames > 0
+    obs: list[np.ndarray] = []
+    moving_frames = 0
+    flat = None  # the flat field, once the vignetting is measured
+    vignetting = np.zeros(3)
     u_prev = None
     essential_wait = 0  # frames before the essential-matrix fallback may be tried again
     down_w, down_t = None, None  # the latest measured ground normal, in the tilt prior's world frame
@@ -167,9 +180,30 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
             if gyro.covers(np.array([t0, t1])).all():
                 prior_c = R_bc.T @ gyro.relative_matrix(t0, t1) @ R_bc
                 predict = _predictor(model, prior_c)
+        if flat is not None:
+            img = cv2.multiply(img, flat, dtype=cv2.CV_8U)
         cur_mean = cv2.mean(img)[0]
         img_m = gain_matched(prev_mean, img, cur_mean) if prev_img is not None else img
         step = tracker.step(img_m, predict)
+        if observing and step is not None and step.ids.size:
+            # A track's brightness, smoothed over a few pixels (its window's texture averaged out).
+            blurred = cv2.GaussianBlur(img_m, (0, 0), 2.0)
+            xy = step.cur.astype(np.float32)
+            bright = cv2.remap(blurred, xy[:, 0].reshape(1, -1), xy[:, 1].reshape(1, -1), cv2.INTER_LINEAR)
+            obs.append(np.column_stack([np.full(step.ids.size, i), step.ids, step.cur, bright.reshape(-1, 1)]))
+            moving_frames += bool(np.median(np.abs(step.cur - step.prev).sum(axis=1)) > 0.5)
+            if moving_frames >= cfg.vignetting_frames:
+                o = np.vstack(obs)
+                vignetting = vignetting_from_tracks(o[:, 0].astype(np.int64), o[:, 1].astype(np.int64), o[:, 2], o[:, 3],
+                                                    o[:, 4], model.K)
+                flat = flat_field(img.shape[:2], model.K, vignetting)
+                observing, obs = False, []
+                if flat is not None:
+                    # From the next frame on the frames are flat; the tracker's last frame too, so
+                    # that no pair mixes the two.
+                    tracker.flatten(flat)
+                    img = cv2.multiply(img, flat, dtype=cv2.CV_8U)
+                    cur_mean = cv2.mean(img)[0]
         if step is not None:
             measured = down_t is not None and (prev_t - down_t) * 1e-9 <= cfg.measured_normal_hold_s
             if not measured:
@@ -214,7 +248,7 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
                 if len(keys) < kcfg.staggered and (not keys or (t_cam - max(k[1] for k in keys)) * 1e-9
                                                    >= kcfg.max_s / kcfg.staggered - 1e-6):
                     keys.append((i, t_cam, step.ids, step.cur))
-            rows.append((prev_t, t_cam, fr, kms))
+            rows.append((prev_t, t_cam, fr, kms, vignetting if flat is not None else None))
         prev_t, prev_img, prev_mean = t_cam, img, cur_mean
         if progress:
             progress(i)
@@ -295,8 +329,11 @@ def finish_flow(rows: list[tuple[int, int, object]], model: CameraModel, gyro: G
             reason[j] = f"disagrees with the gyro by {disagreement[j]:.2f} deg"
         ok &= ~bad
     keyframes = _keyframe_table([km for r in rows if len(r) > 3 for km in r[3]], R_bc, shift, gyro, cfg)
+    flattened = np.array([len(r) > 4 and r[4] is not None for r in rows], dtype=bool)
+    spans = {tuple(np.round(r[4], 6)) for r in rows if len(r) > 4 and r[4] is not None}
     return FlowResult(t0, t1, rotvec, cov, tracks, inliers, resid, method, ok, reason, float(offset), float(est),
-                      float(est_sigma), source, disagreement, keyframes)
+                      float(est_sigma), source, disagreement, keyframes, flattened=flattened,
+                      vignetting=[[float(c) for c in v] for v in sorted(spans)])
 
 
 def gyro_disagreement_deg(gyro: GyroAttitude | None, t0: np.ndarray, t1: np.ndarray, rotvec: np.ndarray) -> np.ndarray:

@@ -195,6 +195,11 @@ class KltTracker:
         self._img = img
         return out
 
+    def flatten(self, gain: np.ndarray) -> None:
+        """Apply a flat field to the last frame (the next is tracked from it), as to the frames after."""
+        if self._img is not None:
+            self._img = cv2.multiply(self._img, gain, dtype=cv2.CV_8U)
+
     def drop(self, ids: np.ndarray) -> None:
         """Forget tracks found to be outliers (so they do not poison the next pairs)."""
         self._keep(~np.isin(self._ids, ids))

@@ -1,0 +1,45 @@
+"""Vignetting from the tracks' brightness: known fall-offs are found, none is invented."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.vision.vignetting import _terms, flat_field, vignetting_from_tracks
+
+K = np.array([[420.0, 0.0, 319.5], [0.0, 420.0, 239.5], [0.0, 0.0, 1.0]])
+
+
+def _observations(coeffs, n_tracks=3000, frames=40, seed=0):
+    """Tracks crossing the image (each 10 frames, a random drift), a gain per frame, a radiance per track."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    gain = rng.uniform(0.8, 1.2, frames)
+    for k in range(n_tracks):
+        f0 = rng.integers(0, frames - 10)
+        start = rng.uniform([20, 20], [620, 460])
+        step = rng.normal(0, 8, 2)
+        radiance = rng.uniform(40, 200)
+        for j in range(10):
+            x, y = np.clip(start + j * step, 0, [639, 479])
+            v = np.exp(_terms(np.array([x]), np.array([y]), K) @ coeffs)[0]
+            rows.append((f0 + j, k, x, y, gain[f0 + j] * v * radiance * (1 + rng.normal(0, 0.01))))
+    return np.array(rows)
+
+
+def test_a_known_fall_off_is_found_and_none_is_invented():
+    truth = np.array([-0.2, -0.35, -0.05])
+    o = _observations(truth)
+    est = vignetting_from_tracks(o[:, 0].astype(int), o[:, 1].astype(int), o[:, 2], o[:, 3], o[:, 4], K)
+    corner = _terms(np.array([0.0]), np.array([0.0]), K)
+    assert abs((corner @ est).item() - (corner @ truth).item()) < 0.01  # V at the corner to 1 %
+    o = _observations(np.zeros(3), seed=1)
+    est = vignetting_from_tracks(o[:, 0].astype(int), o[:, 1].astype(int), o[:, 2], o[:, 3], o[:, 4], K)
+    assert abs((corner @ est).item()) < 0.01
+    gain = flat_field((480, 640), K, truth)
+    assert abs(gain[240, 320] - 1.0) < 1e-3 and gain[0, 0] > 1.2
+
+
+def test_too_few_observations_correct_nothing():
+    o = _observations(np.array([-0.2, -0.3, 0.0]), n_tracks=50)
+    est = vignetting_from_tracks(o[:, 0].astype(int), o[:, 1].astype(int), o[:, 2], o[:, 3], o[:, 4], K)
+    assert not np.any(est) and flat_field((480, 640), K, est) is None
