@@ -11,11 +11,11 @@ import numpy as np
 
 from pipeline.so3 import matrix_to_rotvec
 from pipeline.vision.keyframe import KeyframeConfig, KeyframeMeasurement, keyframe_measurement
-from pipeline.vision.vignetting import flat_field, vignetting_from_tracks
 from pipeline.vision.gyro_prior import GyroAttitude, TiltPrior
 from pipeline.vision.rotation import rotation_from_flow
 from pipeline.vision.time_offset import estimate_time_offset
 from pipeline.vision.tracker import KltTracker, TrackerConfig
+from pipeline.vision.vignetting import flat_field, vignetting_from_tracks
 
 
 @dataclass(frozen=True)
