@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 
 from pipeline.so3 import rotvec_to_matrix as _exp
-from pipeline.vision.rotation import rotation_angle, translation_for_normal
+from pipeline.vision.rotation import plane_jacobian, rotation_angle, translation_for_normal
 
 
 @dataclass(frozen=True)
@@ -97,16 +97,11 @@ def _jacobian(k: int, R10, u, n, B, X0, x1) -> tuple[np.ndarray, np.ndarray]:
     its tangent plane: d nn / d p[6:8] = B at p = 0, B being orthogonal to n). Forward differences
     cost k + 1 residual evaluations, a twentieth of the flow's time."""
     Rx = X0 @ R10.T
-    q = Rx + np.outer(X0 @ n, u)
+    nx = X0 @ n
+    q = Rx + np.outer(nx, u)
     w = 1.0 / q[:, 2]
     r0 = np.column_stack([q[:, 0] * w, q[:, 1] * w]) - x1
-    zero = np.zeros_like(w)
-    J = np.empty((2 * X0.shape[0], k))
-    for row, D in ((0, np.column_stack([w, zero, -q[:, 0] * w * w])), (1, np.column_stack([zero, w, -q[:, 1] * w * w]))):
-        cols = [np.cross(Rx, D), D * (X0 @ n)[:, None]]  # d q = dtheta x (R10 x0); d q / d u = (n . x0) I
-        if k == 8:
-            cols.append((D @ u)[:, None] * (X0 @ B))  # d q / d p_j = u (B_j . x0)
-        J[row::2] = np.hstack(cols)
+    J = plane_jacobian(Rx, q, nx, u, X0 @ B if k == 8 else None, k)
     return r0.ravel(), J
 
 

@@ -77,6 +77,27 @@ def planar_parameters(u: np.ndarray, rotation_only: bool = False) -> int:
     return 8 if np.linalg.norm(u) > 1e-4 else 6
 
 
+def plane_jacobian(Rx: np.ndarray, q: np.ndarray, nx: np.ndarray, u: np.ndarray, dnx: np.ndarray | None,
+                   k: int) -> np.ndarray:
+    """Jacobian (2m, k) of the projections q[:, :2] / q[:, 2] of q = R x0 + (n . x0) u, rows x, y
+    interleaved, with respect to a left rotation perturbation (3), u (3, when k > 3) and the normal's
+    two coordinates (when k == 8), given Rx = R x0, nx = n . x0 and dnx (m, 2), the normal's two
+    directions dotted with x0: refine_planar's angles and the keyframe fit's tangent plane alike."""
+    w = 1.0 / q[:, 2]
+    zero = np.zeros_like(w)
+    J = np.empty((2 * q.shape[0], k))
+    for row, D in ((0, np.column_stack([w, zero, -q[:, 0] * w * w])), (1, np.column_stack([zero, w, -q[:, 1] * w * w]))):
+        # d q = dtheta x (R x0): d proj / d dtheta = (R x0) x D (written out: np.cross costs 3x this)
+        cols = [np.column_stack([Rx[:, 1] * D[:, 2] - Rx[:, 2] * D[:, 1], Rx[:, 2] * D[:, 0] - Rx[:, 0] * D[:, 2],
+                                 Rx[:, 0] * D[:, 1] - Rx[:, 1] * D[:, 0]])]
+        if k > 3:
+            cols.append(D * nx[:, None])  # d q / d u = (n . x0) I
+        if k == 8:
+            cols.append((D @ u)[:, None] * dnx)  # d q / d n_j = u (dn_j . x0)
+        J[row::2] = np.hstack(cols)
+    return J
+
+
 def refine_planar(R10: np.ndarray, u: np.ndarray, n: np.ndarray, x0: np.ndarray, x1: np.ndarray,
                   iterations: int = 1, u_prior: tuple[np.ndarray, float] | None = None,
                   pixel_sigma: float = 1e-4, n_prior: tuple[np.ndarray, float] | None = None,
@@ -111,26 +132,14 @@ def refine_planar(R10: np.ndarray, u: np.ndarray, n: np.ndarray, x0: np.ndarray,
         a = ang + p[6:8] if k == 8 else ang
         nn = _normal_from_angles(a)
         Rx = x0 @ R.T
-        q = Rx + np.outer(x0 @ nn, uu)
-        w = 1.0 / q[:, 2]
-        zero = np.zeros_like(w)
-        Dx = np.column_stack([w, zero, -q[:, 0] * w * w])  # d(q0 / q2) / dq
-        Dy = np.column_stack([zero, w, -q[:, 1] * w * w])
-        rows = []
-        for D in (Dx, Dy):
-            # d q = dtheta x (R x0): d proj / d dtheta = (R x0) x D (written out: np.cross costs 3x this)
-            cols = [np.column_stack([Rx[:, 1] * D[:, 2] - Rx[:, 2] * D[:, 1], Rx[:, 2] * D[:, 0] - Rx[:, 0] * D[:, 2],
-                                     Rx[:, 0] * D[:, 1] - Rx[:, 1] * D[:, 0]])]
-            if k > 3:
-                cols.append(D * (x0 @ nn)[:, None])  # d q / d u = (n . x0) I
-            if k == 8:
-                dn = np.array([[np.cos(a[0]) * np.cos(a[1]), -np.sin(a[0]) * np.sin(a[1])],
-                               [np.cos(a[0]) * np.sin(a[1]), np.sin(a[0]) * np.cos(a[1])],
-                               [-np.sin(a[0]), 0.0]])
-                cols.append((D @ uu)[:, None] * (x0 @ dn))  # d q / d angle_j = u (dn_j . x0)
-            rows.append(np.hstack(cols))
-        Jp = np.empty((2 * x0.shape[0], k))
-        Jp[0::2], Jp[1::2] = rows
+        nx = x0 @ nn
+        q = Rx + np.outer(nx, uu)
+        dn = None
+        if k == 8:
+            dn = np.array([[np.cos(a[0]) * np.cos(a[1]), -np.sin(a[0]) * np.sin(a[1])],
+                           [np.cos(a[0]) * np.sin(a[1]), np.sin(a[0]) * np.cos(a[1])],
+                           [-np.sin(a[0]), 0.0]])
+        Jp = plane_jacobian(Rx, q, nx, uu, x0 @ dn if k == 8 else None, k)
         extra = []
         if u_prior is not None and k > 3:
             E = np.zeros((3, k))
