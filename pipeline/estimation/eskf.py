@@ -34,7 +34,7 @@ The loop is inherent (each step depends on the last) and runs in numba.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numba
 import numpy as np
@@ -190,6 +190,47 @@ def _mm3T(A, B, out):
 
 
 @numba.njit(cache=True)
+def _mTm3(A, B, out):
+    """out = A.T @ B for 3x3 arrays."""
+    for r in range(3):
+        for c in range(3):
+            out[r, c] = A[0, r] * B[0, c] + A[1, r] * B[1, c] + A[2, r] * B[2, c]
+
+
+@numba.njit(cache=True)
+def _mTv3(A, x, out):
+    """out = A.T @ x for a 3x3 array and a 3-vector."""
+    for r in range(3):
+        out[r] = A[0, r] * x[0] + A[1, r] * x[1] + A[2, r] * x[2]
+
+
+@numba.njit(cache=True)
+def _mv3(A, x, out):
+    """out = A @ x for a 3x3 array and a 3-vector."""
+    for r in range(3):
+        out[r] = A[r, 0] * x[0] + A[r, 1] * x[1] + A[r, 2] * x[2]
+
+
+@numba.njit(cache=True)
+def _gain_terms(P, H, Rm, C, Sy):
+    """C = P H^T (nx, 3) and Sy = H C + Rm (3, 3), written out (a BLAS call per 3x3 product costs more
+    than the product)."""
+    nx = P.shape[0]
+    for r in range(nx):
+        for c in range(3):
+            v = 0.0
+            for k in range(nx):
+                v += P[r, k] * H[c, k]
+            C[r, c] = v
+    for r in range(3):
+        for c in range(3):
+            v = Rm[r, c]
+            for k in range(nx):
+                v += H[r, k] * C[k, c]
+            Sy[r, c] = v
+
+
+@numba.njit(cache=True)
 def _exp_jr_into(v, dR, Jr):
     """Rodrigues' exp and the right Jacobian of v, written into dR and Jr (no allocation)."""
     th2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
@@ -210,42 +251,75 @@ def _exp_jr_into(v, dR, Jr):
             Jr[r, col] = eye - bb * K[r][col] + c * k2
 
 
-@numba.njit(cache=True)
-def _propagate(R, b, P, w0, w1, dt, q_ang, q_bias, q_abias, pre_on, J, Sig, S, L):
-    """One step of length dt with rates w0 -> w1 (trapezoid): nominal and error covariance, in place.
+EPOCH_STEPS = 10  # the covariance is brought forward at least this often (IMU steps) without an event
 
-    State (dtheta, db, dba): F = [[dR^T, -Jr dt, 0], [0, I, 0], [0, 0, I]] is applied block by block:
-    only the attitude rows change (``L`` (3, 3) is scratch for the attitude-accel-bias block). While a
-    flow pair is open (``pre_on``) the relative rotation's bias Jacobian J and its noise covariance
-    Sig are pre-integrated with the same step. ``S`` is scratch space (8, 3, 3): the loop allocates nothing.
-    """
-    dR, Jr, A, Bm, M, Nn, T1, T2 = S[0], S[1], S[2], S[3], S[4], S[5], S[6], S[7]
-    phi = L[0]  # scratch row: overwritten by the attitude-accel-bias block below, after its last use
+
+@numba.njit(cache=True, inline="always")
+def _advance(R, b, gyro, k, la, lb, dt, q_ang, R_e0, EB, ep, dR, Jr, phi):
+    """One step of dt from rate w(la) to w(lb), w(l) = gyro[k] + (gyro[k+1] - gyro[k]) l (trapezoid):
+    the nominal attitude, in place, and the step folded into the epoch's transition of the
+    (dtheta, db) error, so that the covariance is propagated once per epoch (``_flush``), not once per
+    sample. The composite of F = [[dR^T, -Jr dt], [0, I]] over the epoch's steps is [[A, EB], [0, I]]
+    with A = R^T R_e0 (R_e0: the attitude when the epoch began, recorded here) and
+    EB <- dR^T EB - Jr dt; the angle noise, isotropic, is unchanged by the rotations it goes through
+    (A q I A^T = q I), so its sum ep[0] is exact too (ep[1]: the epoch's length, ep[2]: its steps).
+    Scalars and inlining, no array views: in numba each view or array argument costs atomic
+    reference counting, which was most of the filter's time."""
+    if ep[2] == 0.0:
+        for r in range(3):
+            for c in range(3):
+                R_e0[r, c] = R[r, c]
     for i in range(3):
-        phi[i] = (0.5 * (w0[i] + w1[i]) - b[i]) * dt
+        g0 = gyro[k, i]
+        g1 = gyro[k + 1, i]
+        phi[i] = (g0 + (g1 - g0) * (0.5 * (la + lb)) - b[i]) * dt
     _exp_jr_into(phi, dR, Jr)
-    _mm3(R, dR, T1)
     for r in range(3):
-        for c in range(3):
-            R[r, c] = T1[r, c]
-            A[r, c] = dR[c, r]
-            Bm[r, c] = -Jr[r, c] * dt
-    # M = A Ptt + B Pbt ; N = A Ptb + B Pbb (Pbt = Ptb^T)
+        r0, r1, r2 = R[r, 0], R[r, 1], R[r, 2]
+        R[r, 0] = r0 * dR[0, 0] + r1 * dR[1, 0] + r2 * dR[2, 0]
+        R[r, 1] = r0 * dR[0, 1] + r1 * dR[1, 1] + r2 * dR[2, 1]
+        R[r, 2] = r0 * dR[0, 2] + r1 * dR[1, 2] + r2 * dR[2, 2]
+    m00, m01, m02 = EB[0, 0], EB[0, 1], EB[0, 2]
+    m10, m11, m12 = EB[1, 0], EB[1, 1], EB[1, 2]
+    m20, m21, m22 = EB[2, 0], EB[2, 1], EB[2, 2]
+    for r in range(3):
+        d0, d1, d2 = dR[0, r], dR[1, r], dR[2, r]
+        EB[r, 0] = d0 * m00 + d1 * m10 + d2 * m20 - Jr[r, 0] * dt
+        EB[r, 1] = d0 * m01 + d1 * m11 + d2 * m21 - Jr[r, 1] * dt
+        EB[r, 2] = d0 * m02 + d1 * m12 + d2 * m22 - Jr[r, 2] * dt
+    ep[0] += q_ang * dt
+    ep[1] += dt
+    ep[2] += 1.0
+
+
+@numba.njit(cache=True)
+def _flush(P, R, R_e0, EB, ep, q_bias, q_abias, pre_on, J, Sig, S, L):
+    """The epoch's transition applied to the covariance, P <- Phi P Phi^T + Q with
+    Phi = [[A, EB, 0], [0, I, 0], [0, 0, I]], A = R^T R_e0, block by block (only the attitude rows
+    change), and, while a flow pair is open (``pre_on``), to its pre-integrated bias Jacobian and
+    noise, J <- A J + EB, Sig <- A Sig A^T + (sum q dt) I; then the epoch restarts. The gyro-bias
+    walk q_b over the epoch's T enters as the continuous integral of its effect on the attitude
+    (dtheta ~ -(T - t) db): Q = q_b [[T^3/3, -T^2/2], [-T^2/2, T]] (the per-step sum differs by
+    O(dt/T) of a term ~1e-12 of P). ``S`` (8, 3, 3) and ``L`` (3, 3) are scratch."""
+    if ep[2] == 0.0:
+        return
+    A, Bm, M, Nn, T1, T2 = S[3], EB, S[4], S[5], S[6], S[7]
+    _mTm3(R, R_e0, A)
+    # M = A Ptt + B Pbt ; N = A Ptb + B Pbb (Pbt = Ptb^T) ; L = A Pta + B Pba
     for r in range(3):
         for c in range(3):
             m = 0.0
             nn = 0.0
+            ll = 0.0
             for k in range(3):
                 m += A[r, k] * P[k, c] + Bm[r, k] * P[3 + k, c]
                 nn += A[r, k] * P[k, 3 + c] + Bm[r, k] * P[3 + k, 3 + c]
+                ll += A[r, k] * P[k, 6 + c] + Bm[r, k] * P[3 + k, 6 + c]
             M[r, c] = m
             Nn[r, c] = nn
-            ll = 0.0
-            for k in range(3):
-                ll += A[r, k] * P[k, 6 + c] + Bm[r, k] * P[3 + k, 6 + c]
             L[r, c] = ll
+    q_sum, T = ep[0], ep[1]
     if pre_on:
-        # J <- A J + B ; Sig <- A Sig A^T + q dt I
         for r in range(3):
             for c in range(3):
                 v = Bm[r, c]
@@ -265,7 +339,7 @@ def _propagate(R, b, P, w0, w1, dt, q_ang, q_bias, q_abias, pre_on, J, Sig, S, L
                     v += T1[r, k] * A[c, k]
                 Sig[r, c] = v
                 Sig[c, r] = v
-            Sig[r, r] += q_ang * dt
+            Sig[r, r] += q_sum
     # P'tt = M A^T + N B^T ; P'tb = N
     for r in range(3):
         for c in range(3):
@@ -273,6 +347,8 @@ def _propagate(R, b, P, w0, w1, dt, q_ang, q_bias, q_abias, pre_on, J, Sig, S, L
             for k in range(3):
                 v += M[r, k] * A[c, k] + Nn[r, k] * Bm[c, k]
             T1[r, c] = v
+    qb_tt = q_bias * T * T * T / 3.0
+    qb_tb = -0.5 * q_bias * T * T
     for r in range(3):
         for c in range(3):
             P[r, c] = 0.5 * (T1[r, c] + T1[c, r])  # kept symmetric
@@ -280,10 +356,17 @@ def _propagate(R, b, P, w0, w1, dt, q_ang, q_bias, q_abias, pre_on, J, Sig, S, L
             P[3 + c, r] = Nn[r, c]
             P[r, 6 + c] = L[r, c]
             P[6 + c, r] = L[r, c]
-        P[r, r] += q_ang * dt
-        P[3 + r, 3 + r] += q_bias * dt
-        P[6 + r, 6 + r] += q_abias * dt
-    return R, P
+        P[r, r] += q_sum + qb_tt
+        P[r, 3 + r] += qb_tb
+        P[3 + r, r] += qb_tb
+        P[3 + r, 3 + r] += q_bias * T
+        P[6 + r, 6 + r] += q_abias * T
+    for r in range(3):
+        for c in range(3):
+            EB[r, c] = 0.0
+    ep[0] = 0.0
+    ep[1] = 0.0
+    ep[2] = 0.0
 
 
 @numba.njit(cache=True)
@@ -333,7 +416,10 @@ def _apply(R, b, P, y, C, Sy, gate):
         for c in range(3):
             K[r, c] = C[r, 0] * Si[0, c] + C[r, 1] * Si[1, c] + C[r, 2] * Si[2, c]
         dx[r] = K[r, 0] * y[0] + K[r, 1] * y[1] + K[r, 2] * y[2]
-    R = R @ _exp(dx[0:3])
+    dR = np.empty((3, 3))
+    Jr = np.empty((3, 3))
+    _exp_jr_into(dx[0:3], dR, Jr)
+    _mm3(R.copy(), dR, R)
     for i in range(nx - 3):
         b[i] += dx[3 + i]
     for r in range(nx):
@@ -348,8 +434,10 @@ def _apply(R, b, P, y, C, Sy, gate):
 @numba.njit(cache=True)
 def _update(R, b, P, y, H, Rm, gate):
     """Standard update for a measurement linear in the error state (H: 3 x 9)."""
-    C = P @ H.T
-    return _apply(R, b, P, y, C, H @ C + Rm, gate)
+    C = np.empty((P.shape[0], 3))
+    Sy = np.empty((3, 3))
+    _gain_terms(P, H, Rm, C, Sy)
+    return _apply(R, b, P, y, C, Sy, gate)
 
 
 @numba.njit(cache=True)
@@ -396,16 +484,25 @@ def _apply_camera_tilt(R, b, P, up, cov, R_meas, H, floor2, gate):
     """World up measured in the body frame by the camera (the ground's normal) when the attitude was
     ``R_meas``: rotated into the current body frame, H = [[up_b]x, 0], noise its covariance (rank 2,
     the radial direction carries no information) plus ``floor2`` I."""
-    Rrel = R.T @ R_meas
-    fb = Rrel @ up
-    h = R.T @ np.array([0.0, 0.0, 1.0])
+    Rrel = np.empty((3, 3))
+    _mTm3(R, R_meas, Rrel)
+    fb = np.empty(3)
+    _mv3(Rrel, up, fb)
+    h = np.empty(3)
+    for i in range(3):
+        h[i] = R[2, i]  # R^T e_z
     H[:, :] = 0.0
-    H[0:3, 0:3] = _skew(h)
-    C = P @ H.T
-    Rm = Rrel @ cov @ Rrel.T
+    H[0, 1], H[0, 2], H[1, 0], H[1, 2], H[2, 0], H[2, 1] = -h[2], h[1], h[2], -h[0], -h[1], h[0]
+    T = np.empty((3, 3))
+    Rm = np.empty((3, 3))
+    _mm3(Rrel, cov, T)
+    _mm3T(T, Rrel, Rm)
     for i in range(3):
         Rm[i, i] += floor2
-    return _apply(R, b, P, fb - h, C, H @ C + Rm, gate)
+    C = np.empty((P.shape[0], 3))
+    Sy = np.empty((3, 3))
+    _gain_terms(P, H, Rm, C, Sy)
+    return _apply(R, b, P, fb - h, C, Sy, gate)
 
 
 @numba.njit(cache=True)
@@ -413,29 +510,40 @@ def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, a
                    adapt, adapt_on, adapt_weight, accel_gate, adapt_cap):
     """The zero-rate and gravity measurements that waited for the open flow pair to close.
     ``adapt`` holds [EMA of the gravity NIS per dof, sum of scales, updates] (_adapt_noise)."""
+    zr = np.eye(3)
     if pend_zr:
         H[:, :] = 0.0
         for i in range(3):
             H[i, 3 + i] = 1.0
-        R, b, P, used, d2 = _update(R, b, P, pend_w - b[0:3], H, np.eye(3) * zr_var, 1e9)
+            zr[i, i] = zr_var
+        R, b, P, used, d2 = _update(R, b, P, pend_w - b[0:3], H, zr, 1e9)
     used = False
     if pend_acc:
         # The specific force's direction, its accelerometer bias removed, in the current body frame.
-        Rrel = R.T @ R_pend
+        Rrel = np.empty((3, 3))
+        _mTm3(R, R_pend, Rrel)
         fa = pend_f - b[3:6]
         fa_n = np.sqrt(fa[0] * fa[0] + fa[1] * fa[1] + fa[2] * fa[2])
         u = fa / fa_n
-        fb = Rrel @ u
-        h = R.T @ np.array([0.0, 0.0, 1.0])
+        fb = np.empty(3)
+        _mv3(Rrel, u, fb)
+        h = np.empty(3)
+        for i in range(3):
+            h[i] = R[2, i]  # R^T e_z
         H[:, :] = 0.0
-        H[0:3, 0:3] = _skew(h)
+        H[0, 1], H[0, 2], H[1, 0], H[1, 2], H[2, 0], H[2, 1] = -h[2], h[1], h[2], -h[0], -h[1], h[0]
         # A bias error dba left in f moves its direction by (I - u u^T) dba / |f| (in the body frame of
         # the measurement, rotated to now).
-        Pu = np.eye(3) - np.outer(u, u)
-        H[0:3, 6:9] = (Rrel @ Pu) / fa_n
+        for r in range(3):
+            for c in range(3):
+                v = Rrel[r, c]
+                for k in range(3):
+                    v -= Rrel[r, k] * u[k] * u[c]
+                H[r, 6 + c] = v / fa_n
         y = fb - h
-        C = P @ H.T
-        S0 = H @ C
+        C = np.empty((P.shape[0], 3))
+        S0 = np.empty((3, 3))
+        _gain_terms(P, H, np.zeros((3, 3)), C, S0)
         scale = 1.0
         if adapt_on:
             d2n = _quad3(y, _inv3(S0 + np.eye(3) * accel_sigma**2, np.empty((3, 3))))
@@ -443,7 +551,9 @@ def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, a
             # inflated by |r| / k), so the onset of an acceleration cannot kick the bias before the
             # average has caught up.
             scale = _adapt_noise(adapt, d2n, 2.0, adapt_weight, HUBER_K, adapt_cap)
-        R, b, P, used, d2 = _apply(R, b, P, y, C, S0 + np.eye(3) * (scale * accel_sigma**2), accel_gate)
+        for i in range(3):
+            S0[i, i] += scale * accel_sigma**2
+        R, b, P, used, d2 = _apply(R, b, P, y, C, S0, accel_gate)
         if used:
             P = _tilt_floor(R, P, tilt_floor2)
     return R, b, P, used
@@ -479,11 +589,19 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
          adapt_on, adapt_w_accel, adapt_w_flow, accel_gate, accel_change_gate, adapt_cap,
          cam_t, cam_up, cam_cov, cam_floor2, cam_gate, cam_hold_ns, tilt_rate_gate):
     n = t_ns.shape[0]
-    Rs = np.zeros((n, 3, 3))
-    bs = np.zeros((n, 3))
-    Ps = np.zeros((n, 6, 6))  # the (attitude, gyro bias) block: the accelerometer bias is a nuisance state
-    bas = np.zeros((n, 3))
-    R = R0.copy()  # updated in place by _propagate
+    # Every row is written below: np.empty spares a pass over ~400 bytes a sample (zeroing 100 MB of
+    # covariances took a fifth of the filter's time).
+    Rs = np.empty((n, 3, 3))
+    bs = np.empty((n, 3))
+    # The (attitude, gyro bias) block of the covariance (the accelerometer bias is a nuisance state),
+    # once per epoch: it changes only where _flush or an update runs, and sample k's is
+    # Ps[P_at[k]]. Pages of Ps beyond the epochs are never touched.
+    Ps = np.empty((n, 6, 6))
+    P_at = np.empty(n, np.int32)
+    n_ep = 0
+    dirty = False
+    bas = np.empty((n, 3))
+    R = R0.copy()  # updated in place by _advance
     b = b0.copy()  # gyro bias (0:3) and accelerometer bias (3:6)
     P = P0.copy()
     pre_on = False
@@ -528,6 +646,20 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
     FSi = np.zeros((3, 3))
     FS = np.zeros((3, 3))
     FC = np.zeros((9, 3))
+    FR = np.zeros((3, 3))  # the predicted relative rotation, the measured one and their difference
+    FM = np.zeros((3, 3))
+    FD = np.zeros((3, 3))
+    # The epoch's transition (_advance, _flush) and the rates at a step's split points.
+    R_e0 = np.eye(3)
+    EB = np.zeros((3, 3))
+    ep = np.zeros(3)
+    WA = np.zeros(3)
+    WB = np.zeros(3)
+    adR = np.zeros((3, 3))  # _advance's scratch
+    aJr = np.zeros((3, 3))
+    aphi = np.zeros(3)
+    fw = np.zeros(3)
+    ww = np.zeros(3)
     # Camera tilt measurements (world up in the body frame at cam_t) wait like gravity's.
     mc = cam_t.shape[0]
     ci = 0
@@ -543,12 +675,11 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
     bs[0] = b[0:3]
     bas[0] = b[3:6]
     Ps[0] = P[0:6, 0:6]
+    P_at[0] = 0
     for k in range(n - 1):
         ta = t_ns[k]
         tb = t_ns[k + 1]
         t_cur = ta
-        w_a = gyro[k]
-        w_b = gyro[k + 1]
         span = float(tb - ta)
         while use_flow:
             if not pre_on:
@@ -562,21 +693,28 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
             # Propagate exactly to the event, rates interpolated within the IMU step.
             dt = (t_evt - t_cur) * 1e-9
             if dt > 0:
-                wa = w_a + (w_b - w_a) * ((t_cur - ta) / span)
-                wb = w_a + (w_b - w_a) * ((t_evt - ta) / span)
-                R, P = _propagate(R, b, P, wa, wb, dt, q_ang[k + 1], q_bias, q_abias, pre_on, J, Sig, S, L)
+                _advance(R, b, gyro, k, (t_cur - ta) / span, (t_evt - ta) / span, dt, q_ang[k + 1], R_e0, EB, ep,
+                         adR, aJr, aphi)
             t_cur = t_evt
+            # The covariance (and the open pair's J, Sig) brought to the event.
+            _flush(P, R, R_e0, EB, ep, q_bias, q_abias, pre_on, J, Sig, S, L)
+            dirty = True
             if pre_on:
                 if flow_ok[j]:
                     # y = log(Rhat01^T R_meas) = J db0 + w + n; dtheta1 = Rhat01^T dtheta0 + J db0 + w.
-                    R01 = R_clone.T @ R
-                    y = _log(R01.T @ _exp(flow_r[j]))
-                    rot = np.sqrt(np.sum(flow_r[j] ** 2))
-                    Rm = flow_cov[j] + np.eye(3) * (flow_floor**2 + (flow_scale_error * rot) ** 2)
+                    _mTm3(R_clone, R, FR)
+                    _exp_jr_into(flow_r[j], FM, FU)
+                    _mTm3(FR, FM, FD)
+                    y = _log(FD)
+                    fr = flow_r[j]
+                    rot = np.sqrt(fr[0] * fr[0] + fr[1] * fr[1] + fr[2] * fr[2])
+                    Rm = flow_cov[j].copy()
+                    for i in range(3):
+                        Rm[i, i] += flow_floor**2 + (flow_scale_error * rot) ** 2
                     # T = J Pbb0; JPJ = T J^T; C = [R01^T P0b J^T + JPJ + Sig ; T^T] (Pbb0 symmetric).
                     _mm3(J, Pbb0, FT)
                     _mm3T(FT, J, FJPJ)
-                    _mm3(R01.T.copy(), P0b, FU)
+                    _mTm3(FR, P0b, FU)
                     _mm3T(FU, J, FV)
                     for r in range(3):
                         for c in range(3):
@@ -624,12 +762,12 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
         # Remaining part of the step.
         dt = (tb - t_cur) * 1e-9
         if dt > 0:
-            wa = w_a + (w_b - w_a) * ((t_cur - ta) / span)
-            R, P = _propagate(R, b, P, wa, w_b, dt, q_ang[k + 1], q_bias, q_abias, pre_on, J, Sig, S, L)
+            _advance(R, b, gyro, k, (t_cur - ta) / span, 1.0, dt, q_ang[k + 1], R_e0, EB, ep, adR, aJr, aphi)
         # Gravity from the accelerometer, when the body is close to unaccelerated; zero rate when still.
         if use_accel:
-            acc_sum += accel[k + 1]
-            gyr_sum += w_b
+            for i in range(3):
+                acc_sum[i] += accel[k + 1, i]
+                gyr_sum[i] += gyro[k + 1, i]
             still_n += still[k + 1]
             acc_n += 1
         if use_accel and acc_n >= accel_every:
@@ -644,17 +782,23 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
             # The rate that matters is the tilt's (world x, y): a turn about the vertical (a yaw spin in
             # a hover) leaves gravity where it was, and it is what makes the accelerometer bias seen
             # (the bias turns with the body, gravity does not).
-            ww = R @ (w_b - b[0:3])
-            wn = np.sqrt(ww[0] * ww[0] + ww[1] * ww[1]) if tilt_rate_gate else np.sqrt(np.sum((w_b - b[0:3]) ** 2))
+            for i in range(3):
+                WA[i] = gyro[k + 1, i] - b[i]
+            _mv3(R, WA, ww)
+            wn = np.sqrt(ww[0] * ww[0] + ww[1] * ww[1]) if tilt_rate_gate else np.sqrt(WA[0] ** 2 + WA[1] ** 2 + WA[2] ** 2)
             # Gravity is fixed in the world: a specific-force direction that moved in the world frame
             # since the last window (the body's rotation taken out by the gyro) is an acceleration.
-            f_dir = f / fn
-            fw = R @ f_dir
+            for i in range(3):
+                WA[i] = f[i] / fn
+            _mv3(R, WA, fw)
             # Against the mean of the last CHANGE_WINDOWS windows: a half-second baseline sees an
             # acceleration begin or end while the vibration left in each window averages down.
-            ref = fw_ring.sum(axis=0)
-            nr = np.sqrt(ref[0] * ref[0] + ref[1] * ref[1] + ref[2] * ref[2])
-            steady = ring_n >= fw_ring.shape[0] and (fw[0] * ref[0] + fw[1] * ref[1] + fw[2] * ref[2]) > cos_change_gate * nr
+            for i in range(3):
+                WB[i] = 0.0
+                for r in range(fw_ring.shape[0]):
+                    WB[i] += fw_ring[r, i]
+            nr = np.sqrt(WB[0] * WB[0] + WB[1] * WB[1] + WB[2] * WB[2])
+            steady = ring_n >= fw_ring.shape[0] and (fw[0] * WB[0] + fw[1] * WB[1] + fw[2] * WB[2]) > cos_change_gate * nr
             fw_ring[ring_i] = fw
             ring_i = (ring_i + 1) % fw_ring.shape[0]
             ring_n += 1
@@ -671,23 +815,34 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
             acc_n = 0
         while ci < mc and cam_t[ci] <= tb:
             # Rotated from its instant to the step's end by the gyro (the two are < 1 step apart).
-            dRc = _exp((w_b - b[0:3]) * ((tb - cam_t[ci]) * 1e-9))
+            dRc = _exp((gyro[k + 1] - b[0:3]) * ((tb - cam_t[ci]) * 1e-9))
             cam_f[:] = dRc.T @ cam_up[ci]
             cam_C[:, :] = dRc.T @ cam_cov[ci] @ dRc
             R_pend_cam[:, :] = R
             pend_cam = True
             ci += 1
+        if (not pre_on and (pend_acc or pend_zr or pend_cam)) or ep[2] >= EPOCH_STEPS:
+            _flush(P, R, R_e0, EB, ep, q_bias, q_abias, pre_on, J, Sig, S, L)
+            dirty = True
         if not pre_on and (pend_acc or pend_zr or pend_cam):
             R, b, P, last_cam = _apply_waiting(
                 R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend, pend_cam, cam_f, cam_C, R_pend_cam,
                 accel_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate, adapt_cap, cam_floor2,
                 cam_gate, counts, updates, k + 1, tb, last_cam)
             pend_acc = pend_zr = pend_cam = False
-        Rs[k + 1] = R
-        bs[k + 1] = b[0:3]
-        bas[k + 1] = b[3:6]
-        Ps[k + 1] = P[0:6, 0:6]
-    return (Rs, bs, Ps, bas, n_flow_used, n_flow_rejected, counts[1], counts[0],
+        for r in range(3):
+            for c in range(3):
+                Rs[k + 1, r, c] = R[r, c]
+            bs[k + 1, r] = b[r]
+            bas[k + 1, r] = b[3 + r]
+        if dirty:
+            n_ep += 1
+            for r in range(6):
+                for c in range(6):
+                    Ps[n_ep, r, c] = P[r, c]
+            dirty = False
+        P_at[k + 1] = n_ep
+    return (Rs, bs, Ps[:n_ep + 1], P_at, bas, n_flow_used, n_flow_rejected, counts[1], counts[0],
             adapt_acc[1] / adapt_acc[2] if adapt_acc[2] > 0 else 1.0,
             adapt_flow[1] / adapt_flow[2] if adapt_flow[2] > 0 else 1.0, adapt_acc[3], adapt_flow[3],
             counts[2], counts[3], updates)
@@ -710,6 +865,22 @@ class FilterOutput:
     camera_tilt_rejected: int = 0
     updates: np.ndarray | None = None  # per sample: bit 1 gravity, 2 camera tilt, 4 zero rate, 8 flow
     accel_bias: np.ndarray | None = None  # (n, 3) the accelerometer bias estimate [m/s^2], body frame
+    # When given, P holds one covariance per epoch and sample k's is P[P_at[k]] (the covariance changes
+    # only where it is propagated or updated); None: P is per sample.
+    P_at: np.ndarray | None = None
+
+    def covariance(self, k: int) -> np.ndarray:
+        """The (6, 6) covariance of sample k."""
+        return self.P[k] if self.P_at is None else self.P[self.P_at[k]]
+
+    def covariances(self, block: slice = slice(0, 6)) -> np.ndarray:
+        """The per-sample covariances (n, s, s) of the state block ``block`` (default: all six)."""
+        P = self.P[:, block, block]
+        return P if self.P_at is None else P[self.P_at]
+
+    def per_sample(self) -> "FilterOutput":
+        """The same output with one covariance per sample."""
+        return self if self.P_at is None else replace(self, P=self.P[self.P_at], P_at=None)
 
 
 def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.ndarray, b0: np.ndarray,
@@ -736,7 +907,7 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
     est_ba = bool(config.estimate_accel_bias and config.use_accel)
     P9[6:9, 6:9] = np.eye(3) * (config.accel_bias_sd**2 if est_ba else 0.0)
     b9 = np.concatenate([np.asarray(b0, dtype=np.float64), np.zeros(3)])
-    Rs, bs, Ps, bas, fu, fr, au, zu, sa, sf, ma, mf, cu, cr, upd = _run(
+    Rs, bs, Ps, P_at, bas, fu, fr, au, zu, sa, sf, ma, mf, cu, cr, upd = _run(
         np.ascontiguousarray(t_ns, dtype=np.int64), np.ascontiguousarray(gyro, dtype=np.float64),
         np.ascontiguousarray(accel, dtype=np.float64), np.ascontiguousarray(R0, dtype=np.float64),
         b9, P9, q_step, float(noise.bias_psd), float(config.accel_bias_walk**2 if est_ba else 0.0),
@@ -756,7 +927,7 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         float(config.camera_tilt_gate), int(config.camera_supersedes_gravity_s * 1e9),
         bool(config.gate_tilt_rate_only))
     return FilterOutput(Rs, bs, Ps, int(fu), int(fr), int(au), int(zu), float(sa), float(sf), float(ma), float(mf),
-                        int(cu), int(cr), upd, bas)
+                        int(cu), int(cr), upd, bas, P_at)
 
 
 def camera_tilt_events(flow: dict | None) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:

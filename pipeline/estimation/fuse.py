@@ -138,8 +138,8 @@ def final_prior(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, fwd: Filt
     pass (combine_two_filters). A wider heading prior makes the EKF's linearisation invent heading
     information (30 deg: backward heading errors of 30-40 deg with a 12-deg sigma on the demo)."""
     R_end, b_end = fwd.R[-1].copy(), fwd.bias[-1].copy()
-    tilt_var = fwd.P[-1][0:2, 0:2].diagonal().max() + np.radians(2.0) ** 2
-    bias_P = fwd.P[-1][3:6, 3:6] + np.eye(3) * max(noise.bias_instability, np.radians(0.5)) ** 2
+    tilt_var = fwd.covariance(-1)[0:2, 0:2].diagonal().max() + np.radians(2.0) ** 2
+    bias_P = fwd.covariance(-1)[3:6, 3:6] + np.eye(3) * max(noise.bias_instability, np.radians(0.5)) ** 2
     source = "forward pass (no motionless end)"
     if segs and segs[-1].stop >= t_ns.size:
         sl = slice(segs[-1].start, segs[-1].stop)
@@ -153,7 +153,7 @@ def final_prior(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, fwd: Filt
         bias_P = np.eye(3) * max(noise.bias_instability, 1e-4) ** 2
         source = "motionless end"
     P = np.zeros((6, 6))
-    yaw_var = float(np.array([0.0, 0.0, 1.0]) @ R_end @ fwd.P[-1][0:3, 0:3] @ R_end.T @ np.array([0.0, 0.0, 1.0]))
+    yaw_var = float(np.array([0.0, 0.0, 1.0]) @ R_end @ fwd.covariance(-1)[0:3, 0:3] @ R_end.T @ np.array([0.0, 0.0, 1.0]))
     P[0:3, 0:3] = R_end.T @ np.diag([tilt_var, tilt_var, yaw_var + np.radians(10.0) ** 2]) @ R_end  # world -> body
     P[3:6, 3:6] = bias_P
     return R_end, b_end, P, source
@@ -287,8 +287,9 @@ def gyro_scale_from_flow(t_ns: np.ndarray, gyro: np.ndarray, bias: np.ndarray, f
 
 
 def _entry(res) -> tuple:
-    sig = np.sqrt(np.maximum(np.stack([res.P[:, 0, 0], res.P[:, 1, 1], res.P[:, 2, 2]], axis=1), 0.0))
-    return quat_from_matrix(res.R), res.bias, sig, res.P[:, 0:3, 0:3]
+    P = res.covariances(slice(0, 3))
+    sig = np.sqrt(np.maximum(np.stack([P[:, 0, 0], P[:, 1, 1], P[:, 2, 2]], axis=1), 0.0))
+    return quat_from_matrix(res.R), res.bias, sig, P
 
 
 def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q0=None,

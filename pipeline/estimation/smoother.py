@@ -63,6 +63,7 @@ def run_backward(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R_end: n
     forward's conventions (bias b, not -b). ``R_end, b_end, P_end`` are its prior at the last sample."""
     res = run_filter(-t_ns[::-1], -gyro[::-1], accel[::-1], R_end, -b_end, _negated_bias(P_end), noise, config,
                      reverse_flow(flow), None if still is None else still[::-1])
+    res = res.per_sample()  # the combination pairs the two passes sample by sample
     return FilterOutput(res.R[::-1].copy(), -res.bias[::-1], _negated_bias(res.P[::-1]), res.flow_used,
                         res.flow_rejected, res.accel_used, res.zero_rate_used, res.accel_noise_scale,
                         res.flow_noise_scale, camera_tilt_used=res.camera_tilt_used,
@@ -211,6 +212,7 @@ def combine_two_filters(fwd: FilterOutput, bwd: FilterOutput, tilt_floor_rad: fl
     simulated kinds); the covariance then follows the gain actually used (Joseph form, valid for any
     gain). One numba loop over the samples (6x6 algebra each)."""
     c = np.ascontiguousarray
+    fwd, bwd = fwd.per_sample(), bwd.per_sample()
     R, bias, P = _combine(c(fwd.R), c(fwd.bias), c(fwd.P), c(bwd.R), c(bwd.bias), c(bwd.P),
                           float(tilt_floor_rad**2), bool(keep_forward_heading), float(UNKNOWN_HEADING_VAR))
     return FilterOutput(R, bias, P, fwd.flow_used + bwd.flow_used,

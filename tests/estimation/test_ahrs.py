@@ -90,7 +90,8 @@ def test_accelerated_motion_keeps_the_tilt_and_the_smoother_improves_on_the_forw
     assert rms_f < 0.25 and rms_s < 0.6 * rms_f
     assert fwd.max() < 0.8
     # Consistency: the smoothed tilt error within its 3-sigma almost everywhere.
-    sig = np.sqrt(res.smoothed.P[:, 0, 0] + res.smoothed.P[:, 1, 1])
+    P = res.smoothed.covariances()
+    sig = np.sqrt(P[:, 0, 0] + P[:, 1, 1])
     assert np.mean(np.radians(sm) < 3 * sig) > 0.95
 
 

@@ -53,7 +53,7 @@ def test_precise_flow_for_ten_minutes_keeps_the_covariance_positive_definite():
     P0 = np.diag([np.radians(1.0) ** 2] * 3 + [0.02**2] * 3)
     out = run_filter(t, gyro, accel, R[0].as_matrix(), np.zeros(3), P0, NOISE,
                      FilterConfig(use_accel=False, flow_gate=1e12), flow)
-    assert np.linalg.eigvalsh(out.P[::500]).min() > 0
+    assert np.linalg.eigvalsh(out.P).min() > 0  # every epoch's covariance
     np.testing.assert_allclose(out.bias[-1], BIAS, atol=2e-4)
     assert out.flow_rejected == 0
     # Without gravity the absolute attitude only keeps its initial error: about 1 deg, never more.
