@@ -49,7 +49,7 @@ import numba
 import numpy as np
 
 from pipeline.constants import GRAVITY
-from pipeline.estimation.eskf import FilterOutput, GyroNoise, _exp_jr_into, _log
+from pipeline.estimation.eskf import FilterOutput, GyroNoise, _exp_jr_into, _inv3, _log, _mm3, _mTm3, _mv3
 from pipeline.so3 import rotvec_to_matrix as _exp
 from pipeline.so3 import skew as _skew
 
@@ -58,7 +58,10 @@ from pipeline.so3 import skew as _skew
 class AhrsConfig:
     """The velocity-aided AHRS's settings (SI)."""
 
-    update_interval_s: float = 0.05
+    # 0.1 s (the flow filter's gravity window): against 0.05 s, the same on BROAD (tilt RMSE to
+    # 0.01 deg, mean ratio to offline VQF 1.038 against 1.041), EuRoC 1.605 against 1.634 deg, and
+    # half the epochs (covariance propagation, updates and RTS steps are per epoch): 1.5x faster.
+    update_interval_s: float = 0.1
     # The spread of the true velocity while moving [m/s] and its correlation time [s]: a handheld
     # IMU or a MAV in a room moves at a few tenths of a metre per second, seldom for long in one
     # direction. Adapted to the innovations (below), so this is a floor, not a guess of the flight.
@@ -125,8 +128,8 @@ def _att_bias_block(P9, out):
 
 
 @numba.njit(cache=True)
-def _rows_F(A, B, C, D, X, out):
-    """out = F X for F = [[A, 0, B, 0], [C, I, 0, D], [0, 0, I, 0], [0, 0, 0, I]] (3x3 blocks) and a
+def _rows_F(A, B, C, E, D, X, out):
+    """out = F X for F = [[A, 0, B, 0], [C, I, E, D], [0, 0, I, 0], [0, 0, 0, I]] (3x3 blocks) and a
     12-column X: only the attitude and velocity rows change (about 1/8 of a dense product)."""
     ncol = X.shape[1]
     for c in range(ncol):
@@ -135,86 +138,149 @@ def _rows_F(A, B, C, D, X, out):
             v = X[3 + r, c]
             for k in range(3):
                 a += A[r, k] * X[k, c] + B[r, k] * X[6 + k, c]
-                v += C[r, k] * X[k, c] + D[r, k] * X[9 + k, c]
+                v += C[r, k] * X[k, c] + E[r, k] * X[6 + k, c] + D[r, k] * X[9 + k, c]
             out[r, c] = a
             out[3 + r, c] = v
         for r in range(6, NX):
             out[r, c] = X[r, c]
 
 
-@numba.njit(cache=True)
-def _propagate(R, v, b, ba, P, w, f, dt, q_ang, q_vel, q_bias, q_abias, q_head, Phi, track_phi, S, W):
-    """One IMU step of dt with the rate ``w`` and specific force ``f`` held over it: nominal (R, v) and
-    the 12x12 covariance P <- F P F^T + Q, and Phi <- F Phi when tracked, with
+@numba.njit(cache=True, inline="always")
+def _advance(R, v, b, ba, gyro, accel, k, dt, q_a, R_e0, Bw, Ew, D, ep, dR, Jr, phi):
+    """One IMU step of dt with the rate gyro[k] and the specific force accel[k] held over it: the
+    nominal R and v, in place, and the step folded into the epoch's transition, so that the 12x12
+    covariance is propagated once per epoch (``_flush``) instead of once per sample. Per step
 
-        F = [[dR^T, 0, -Jr dt, 0], [-R [f]x dt, I, 0, -R dt], [0, 0, I, 0], [0, 0, 0, I]]
+        F = [[dR^T, 0, -Jr dt, 0], [-R [f]x dt, I, 0, -R dt], [0, 0, I, 0], [0, 0, 0, I]],
 
-    applied block by block (a dense 12x12 product per sample cost 10x the rest of the filter).
-    ``S`` (7, 3, 3) and ``W`` (2, 12, 12) are scratch: the loop allocates nothing."""
-    dR, Jr, A, B, C, D = S[0], S[1], S[2], S[3], S[4], S[5]
-    x = (w[0] - b[0]) * dt
-    y = (w[1] - b[1]) * dt
-    z = (w[2] - b[2]) * dt
-    phi = S[6, 0]  # scratch row: no allocation per sample
+    and the composite over an epoch is [[A, 0, B, 0], [C, I, E, D], [0, 0, I, 0], [0, 0, 0, I]] with,
+    in world-frame sums (R [f]x R^T = [R f]x), A = R^T R_e0, B = R^T Bw, Bw <- Bw - R_k+1 Jr dt,
+    C = -[sum f_w dt]x R_e0 (ep[3:6]), E <- E - [f_w]x Bw dt, D <- D - R dt (f_w = R f).
+    ep: [sum q dt, T, steps, sum f_w dt (3)]. Scalars and inlining: each numba array view or call
+    argument costs atomic reference counting."""
+    if ep[2] == 0.0:
+        for r in range(3):
+            for c in range(3):
+                R_e0[r, c] = R[r, c]
+    x = (gyro[k, 0] - b[0]) * dt
+    y = (gyro[k, 1] - b[1]) * dt
+    z = (gyro[k, 2] - b[2]) * dt
     phi[0], phi[1], phi[2] = x, y, z
     _exp_jr_into(phi, dR, Jr)
-    fx, fy, fz = f[0] - ba[0], f[1] - ba[1], f[2] - ba[2]
+    fx, fy, fz = accel[k, 0] - ba[0], accel[k, 1] - ba[1], accel[k, 2] - ba[2]
     # The specific force at mid-step in the world frame: R exp(phi / 2) f ~ R (f + phi x f / 2).
     mx = fx + 0.5 * (y * fz - z * fy)
     my = fy + 0.5 * (z * fx - x * fz)
     mz = fz + 0.5 * (x * fy - y * fx)
+    wx = R[0, 0] * fx + R[0, 1] * fy + R[0, 2] * fz
+    wy = R[1, 0] * fx + R[1, 1] * fy + R[1, 2] * fz
+    wz = R[2, 0] * fx + R[2, 1] * fy + R[2, 2] * fz
     for i in range(3):
         v[i] += (R[i, 0] * mx + R[i, 1] * my + R[i, 2] * mz - (GRAVITY if i == 2 else 0.0)) * dt
+    # E <- E - [f_w]x Bw dt (Bw before the step), D <- D - R dt (R before the step).
+    for c in range(3):
+        b0, b1, b2 = Bw[0, c], Bw[1, c], Bw[2, c]
+        Ew[0, c] -= (wy * b2 - wz * b1) * dt
+        Ew[1, c] -= (wz * b0 - wx * b2) * dt
+        Ew[2, c] -= (wx * b1 - wy * b0) * dt
     for r in range(3):
-        # R [f]x: column c of [f]x is f x e_c.
-        C[r, 0] = -(R[r, 1] * fz - R[r, 2] * fy) * dt
-        C[r, 1] = -(R[r, 2] * fx - R[r, 0] * fz) * dt
-        C[r, 2] = -(R[r, 0] * fy - R[r, 1] * fx) * dt
         for c in range(3):
-            A[r, c] = dR[c, r]
-            B[r, c] = -Jr[r, c] * dt
-            D[r, c] = -R[r, c] * dt
+            D[r, c] -= R[r, c] * dt
+    ep[3] += wx * dt
+    ep[4] += wy * dt
+    ep[5] += wz * dt
+    # New attitude, then Bw <- Bw - R_k+1 Jr dt.
+    for r in range(3):
+        r0, r1, r2 = R[r, 0], R[r, 1], R[r, 2]
+        R[r, 0] = r0 * dR[0, 0] + r1 * dR[1, 0] + r2 * dR[2, 0]
+        R[r, 1] = r0 * dR[0, 1] + r1 * dR[1, 1] + r2 * dR[2, 1]
+        R[r, 2] = r0 * dR[0, 2] + r1 * dR[1, 2] + r2 * dR[2, 2]
+    for r in range(3):
+        r0, r1, r2 = R[r, 0], R[r, 1], R[r, 2]
+        for c in range(3):
+            Bw[r, c] -= (r0 * Jr[0, c] + r1 * Jr[1, c] + r2 * Jr[2, c]) * dt
+    ep[0] += q_a * dt
+    ep[1] += dt
+    ep[2] += 1.0
+
+
+@numba.njit(cache=True)
+def _flush(R, P, R_e0, Bw, Ew, D, ep, q_vel, q_bias, q_abias, q_head, Phi, S, W):
+    """The epoch's transition (``_advance``) applied, P <- Phi P Phi^T + Q block by block, Phi kept
+    (the RTS smoother's), and the epoch restarted. Q: the angle noise (exact: isotropic, unchanged by
+    the rotations), the heading noise about world up (q_head T u u^T, u = R^T e_z: exact, each step's
+    u carried to the epoch's end is the end's), the velocity and bias walks; the gyro-bias walk
+    enters the attitude as its continuous integral (q_b [[T^3/3, -T^2/2], [-T^2/2, T]]). The angle
+    noise's leak into the velocity within an epoch (~1e-9 of the velocity variance) is left out.
+    ``Phi`` (5, 3, 3) receives the blocks A, B, C, E, D; ``S`` (6, 3, 3), ``W`` (2, 12, 12) are scratch."""
+    A, B, C, T1 = S[0], S[1], S[2], S[3]
+    _mTm3(R, R_e0, A)
+    _mTm3(R, Bw, B)
+    cx, cy, cz = ep[3], ep[4], ep[5]
+    # C = -[c]x R_e0: row r of [c]x times R_e0.
+    for j in range(3):
+        e0, e1, e2 = R_e0[0, j], R_e0[1, j], R_e0[2, j]
+        C[0, j] = -(-cz * e1 + cy * e2)
+        C[1, j] = -(cz * e0 - cx * e2)
+        C[2, j] = -(-cy * e0 + cx * e1)
     FP, Pn = W[0], W[1]
-    _rows_F(A, B, C, D, P, FP)
-    _rows_F(A, B, C, D, FP.T, Pn)  # (F (F P)^T) = F P^T F^T = F P F^T (P symmetric)
-    if track_phi:
-        _rows_F(A, B, C, D, Phi, FP)
-        Phi[:, :] = FP
-    # New attitude.
-    for r in range(3):
-        r0 = R[r, 0] * dR[0, 0] + R[r, 1] * dR[1, 0] + R[r, 2] * dR[2, 0]
-        r1 = R[r, 0] * dR[0, 1] + R[r, 1] * dR[1, 1] + R[r, 2] * dR[2, 1]
-        r2 = R[r, 0] * dR[0, 2] + R[r, 1] * dR[1, 2] + R[r, 2] * dR[2, 2]
-        R[r, 0], R[r, 1], R[r, 2] = r0, r1, r2
-    # Heading noise about the world vertical (u = R^T e_z in body axes): the velocity bound's
-    # heading information holds only as far as the true velocity is near zero.
+    _rows_F(A, B, C, Ew, D, P, FP)
+    _rows_F(A, B, C, Ew, D, FP.T, Pn)  # F (F P)^T = F P F^T (P symmetric)
+    T = ep[1]
+    q_sum = ep[0]
+    u0, u1, u2 = R[2, 0], R[2, 1], R[2, 2]
+    u = (u0, u1, u2)
     for r in range(3):
         for c in range(3):
-            Pn[r, c] += q_head * dt * R[2, r] * R[2, c]
+            Pn[r, c] += q_head * T * u[r] * u[c]
+    qb_tt = q_bias * T * T * T / 3.0
+    qb_tb = -0.5 * q_bias * T * T
     for i in range(3):
-        Pn[i, i] += q_ang * dt
-        Pn[3 + i, 3 + i] += q_vel * dt
-        Pn[6 + i, 6 + i] += q_bias * dt
-        Pn[9 + i, 9 + i] += q_abias * dt
+        Pn[i, i] += q_sum + qb_tt
+        Pn[i, 6 + i] += qb_tb
+        Pn[6 + i, i] += qb_tb
+        Pn[3 + i, 3 + i] += q_vel * T
+        Pn[6 + i, 6 + i] += q_bias * T
+        Pn[9 + i, 9 + i] += q_abias * T
     for r in range(NX):
         for c in range(r, NX):
             val = 0.5 * (Pn[r, c] + Pn[c, r])
             P[r, c] = val
             P[c, r] = val
+    # The epoch's Phi (for the smoother) as its blocks (A, B, C, E, D), then the accumulators restart.
+    for r in range(3):
+        for c in range(3):
+            Phi[0, r, c] = A[r, c]
+            Phi[1, r, c] = B[r, c]
+            Phi[2, r, c] = C[r, c]
+            Phi[3, r, c] = Ew[r, c]
+            Phi[4, r, c] = D[r, c]
+            Bw[r, c] = 0.0
+            Ew[r, c] = 0.0
+            D[r, c] = 0.0
+    for i in range(6):
+        ep[i] = 0.0
 
 
 @numba.njit(cache=True)
-def _update(R, v, b, ba, P, y, H, Rm, consider, no_heading):
-    """Kalman update for a 3-row measurement linear in the error state; the error is folded into the
-    nominal state (reset). Joseph form for the covariance (the zero-velocity updates are sharp)."""
-    PHt = P @ H.T
-    S = H @ PHt + Rm
-    K = PHt @ np.linalg.inv(S)
+def _update(R, v, b, ba, P, y, o, rm, consider, no_heading, K, X):
+    """Kalman update for y = (state block at row ``o``, 3 rows) + noise rm I, written out (H selects
+    the block): K = P H^T (H P H^T + rm I)^-1; the error folded into the nominal state (reset);
+    Joseph's form for the covariance (the zero-velocity updates are sharp), valid for the modified
+    gains below. ``K`` (12, 3) and ``X`` (12, 12) are scratch."""
+    Sm = np.empty((3, 3))
+    for r in range(3):
+        for c in range(3):
+            Sm[r, c] = P[o + r, o + c] + (rm if r == c else 0.0)
+    Si = _inv3(Sm, np.empty((3, 3)))
+    for r in range(NX):
+        for c in range(3):
+            K[r, c] = P[r, o] * Si[0, c] + P[r, o + 1] * Si[1, c] + P[r, o + 2] * Si[2, c]
     if no_heading:
         # No heading from this measurement: the gain's part about the world vertical (u = R^T e_z,
         # body axes) is removed for the attitude and the gyro bias; Joseph's form keeps P right.
         u = R[2, :]
-        for c in range(K.shape[1]):
+        for c in range(3):
             pa = u[0] * K[0, c] + u[1] * K[1, c] + u[2] * K[2, c]
             pb = u[0] * K[6, c] + u[1] * K[7, c] + u[2] * K[8, c]
             for i in range(3):
@@ -224,53 +290,80 @@ def _update(R, v, b, ba, P, y, H, Rm, consider, no_heading):
         # Schmidt-Kalman: the accelerometer bias is a "consider" state, never estimated (no gain),
         # while its uncertainty stays in the covariance (Joseph form holds for any gain), so the tilt
         # never reads more certain than an accelerometer bias allows.
-        K[9:12, :] = 0.0
-    dx = K @ y
-    R[:, :] = R @ _exp(dx[0:3])
+        for i in range(9, 12):
+            for c in range(3):
+                K[i, c] = 0.0
+    dx = np.empty(NX)
+    for r in range(NX):
+        dx[r] = K[r, 0] * y[0] + K[r, 1] * y[1] + K[r, 2] * y[2]
+    dR = np.empty((3, 3))
+    Jr = np.empty((3, 3))
+    _exp_jr_into(dx[0:3], dR, Jr)
+    _mm3(R.copy(), dR, R)
     for i in range(3):
         v[i] += dx[3 + i]
         b[i] += dx[6 + i]
         ba[i] += dx[9 + i]
-    IKH = np.eye(NX) - K @ H
-    Pn = IKH @ P @ IKH.T + K @ Rm @ K.T
+    # Joseph: X = (I - K H) P = P - K P[o:o+3, :]; P' = X (I - K H)^T + rm K K^T.
     for r in range(NX):
+        k0, k1, k2 = K[r, 0], K[r, 1], K[r, 2]
         for c in range(NX):
-            P[r, c] = 0.5 * (Pn[r, c] + Pn[c, r])
+            X[r, c] = P[r, c] - (k0 * P[o, c] + k1 * P[o + 1, c] + k2 * P[o + 2, c])
+    for r in range(NX):
+        x0, x1, x2 = X[r, o], X[r, o + 1], X[r, o + 2]
+        k0, k1, k2 = K[r, 0], K[r, 1], K[r, 2]
+        for c in range(r, NX):
+            val = X[r, c] - (x0 * K[c, 0] + x1 * K[c, 1] + x2 * K[c, 2]) + rm * (k0 * K[c, 0] + k1 * K[c, 1] + k2 * K[c, 2])
+            P[r, c] = val
+    for r in range(NX):
+        for c in range(r):
+            P[r, c] = P[c, r]
 
 
 @numba.njit(cache=True)
 def _forward(t_ns, gyro, accel, R0, v0, b0, P0, q_ang, q_vel, q_bias, motion_q, rest, every, vel_var, zupt_var,
-             q_white, adapt_on, adapt_time, adapt_cap, q_abias, consider, vel_sigma2, spectral, lp_time, q_head, no_heading):
+             q_white, adapt_on, adapt_time, adapt_cap, q_abias, consider, vel_sigma2, spectral, lp_time, q_head, no_heading,
+             keep_epochs):
     n = t_ns.shape[0]
-    Rs = np.zeros((n, 3, 3))
-    bs = np.zeros((n, 3))
-    Ps = np.zeros((n, 6, 6))
+    # Every row is written (np.empty: zeroing the outputs cost as much as filling them). The
+    # covariance is per epoch (it changes only at the epochs): sample k's is Ps[P_at[k]].
+    Rs = np.empty((n, 3, 3))
+    bs = np.empty((n, 3))
     m_max = n // every + 2
+    Ps = np.empty((m_max, 6, 6))
+    P_at = np.empty(n, np.int32)
+    me = m_max if keep_epochs else 1  # the RTS smoother's epochs
     ep_idx = np.zeros(m_max, np.int64)
-    ep_R = np.zeros((m_max, 3, 3))  # filtered at the epoch
-    ep_v = np.zeros((m_max, 3))
-    ep_b = np.zeros((m_max, 3))
-    ep_ba = np.zeros((m_max, 3))
-    ep_P = np.zeros((m_max, NX, NX))
-    pr_R = np.zeros((m_max, 3, 3))  # predicted at the epoch (before its update)
-    pr_v = np.zeros((m_max, 3))
-    pr_b = np.zeros((m_max, 3))
-    pr_ba = np.zeros((m_max, 3))
-    pr_P = np.zeros((m_max, NX, NX))
-    ep_Phi = np.zeros((m_max, NX, NX))  # transition from the previous epoch to this one
+    ep_R = np.empty((me, 3, 3))  # filtered at the epoch
+    ep_v = np.empty((me, 3))
+    ep_b = np.empty((me, 3))
+    ep_ba = np.empty((me, 3))
+    ep_P = np.empty((me, NX, NX))
+    pr_R = np.empty((me, 3, 3))  # predicted at the epoch (before its update)
+    pr_v = np.empty((me, 3))
+    pr_b = np.empty((me, 3))
+    pr_ba = np.empty((me, 3))
+    pr_P = np.empty((me, NX, NX))
+    ep_Phi = np.empty((me, 5, 3, 3))  # transition from the previous epoch to this one: its blocks (_flush)
     R = R0.copy()
     v = v0.copy()
     b = b0.copy()
     P = P0.copy()
     ba = np.zeros(3)  # accelerometer bias
-    Phi = np.eye(NX)
-    S = np.zeros((7, 3, 3))
+    Phi = np.zeros((5, 3, 3))
+    S = np.zeros((6, 3, 3))
     W = np.zeros((2, NX, NX))
-    H = np.zeros((3, NX))
-    Hb = np.zeros((3, NX))
-    for i in range(3):
-        H[i, 3 + i] = 1.0
-        Hb[i, 6 + i] = 1.0
+    K = np.zeros((NX, 3))
+    X = np.zeros((NX, NX))
+    R_e0 = np.eye(3)  # the epoch's accumulators (_advance)
+    Bw = np.zeros((3, 3))
+    Ew = np.zeros((3, 3))
+    D = np.zeros((3, 3))
+    ep = np.zeros(6)
+    adR = np.zeros((3, 3))
+    aJr = np.zeros((3, 3))
+    aphi = np.zeros(3)
+    y = np.zeros(3)
     ema = vel_var if spectral else vel_sigma2
     v_lp = np.zeros(3)
     scale_sum = 0.0
@@ -289,6 +382,7 @@ def _forward(t_ns, gyro, accel, R0, v0, b0, P0, q_ang, q_vel, q_bias, motion_q, 
     Rs[0] = R
     bs[0] = b
     _att_bias_block(P, Ps[0])
+    P_at[0] = 0
     for k in range(n - 1):
         dt = (t_ns[k + 1] - t_ns[k]) * 1e-9
         # A MEMS sample is the mean over the interval that ends at its stamp (the ADC's decimation
@@ -300,24 +394,36 @@ def _forward(t_ns, gyro, accel, R0, v0, b0, P0, q_ang, q_vel, q_bias, motion_q, 
         wz = gyro[k + 1, 2] - b[2]
         q_a = q_ang + motion_q * (wx * wx + wy * wy + wz * wz)
         if dt > 0:
-            _propagate(R, v, b, ba, P, gyro[k + 1], accel[k + 1], dt, q_a, q_vel, q_bias, q_abias, q_head, Phi, True, S, W)
-        gyr_sum += gyro[k + 1]
+            _advance(R, v, b, ba, gyro, accel, k + 1, dt, q_a, R_e0, Bw, Ew, D, ep, adR, aJr, aphi)
+        for i in range(3):
+            gyr_sum[i] += gyro[k + 1, i]
         rest_n += rest[k + 1]
         acc_n += 1
         if acc_n >= every or k + 1 == n - 1:
+            if ep[2] > 0.0:
+                _flush(R, P, R_e0, Bw, Ew, D, ep, q_vel, q_bias, q_abias, q_head, Phi, S, W)
+            else:
+                Phi[:, :, :] = 0.0
+                for i in range(3):
+                    Phi[0, i, i] = 1.0
             m += 1
             ep_idx[m] = k + 1
-            pr_R[m] = R
-            pr_v[m] = v
-            pr_b[m] = b
-            pr_ba[m] = ba
-            pr_P[m] = P
-            ep_Phi[m] = Phi
+            if keep_epochs:
+                pr_R[m] = R
+                pr_v[m] = v
+                pr_b[m] = b
+                pr_ba[m] = ba
+                pr_P[m] = P
+                ep_Phi[m] = Phi
             dtw = (t_ns[k + 1] - t_ns[k + 1 - acc_n]) * 1e-9
             if rest_n == acc_n:
                 # At rest: the velocity is zero and the mean gyro reading is the bias (N^2 / T).
-                _update(R, v, b, ba, P, -v, H, np.eye(3) * zupt_var, consider, no_heading)
-                _update(R, v, b, ba, P, gyr_sum / acc_n - b, Hb, np.eye(3) * (q_white / max(dtw, 1e-6)), consider, False)
+                for i in range(3):
+                    y[i] = -v[i]
+                _update(R, v, b, ba, P, y, 3, zupt_var, consider, no_heading, K, X)
+                for i in range(3):
+                    y[i] = gyr_sum[i] / acc_n - b[i]
+                _update(R, v, b, ba, P, y, 6, q_white / max(dtw, 1e-6), consider, False, K, X)
                 n_zupt += 1
             else:
                 base = vel_var / max(dtw, 1e-6)
@@ -343,49 +449,145 @@ def _forward(t_ns, gyro, accel, R0, v0, b0, P0, q_ang, q_vel, q_bias, motion_q, 
                         scale = min(max(1.0, ema / vel_sigma2), adapt_cap)
                 scale_sum += scale
                 scale_max = max(scale_max, scale)
-                _update(R, v, b, ba, P, -v, H, np.eye(3) * (base * scale), consider, no_heading)
+                for i in range(3):
+                    y[i] = -v[i]
+                _update(R, v, b, ba, P, y, 3, base * scale, consider, no_heading, K, X)
                 n_vel += 1
-            ep_R[m] = R
-            ep_v[m] = v
-            ep_b[m] = b
-            ep_ba[m] = ba
-            ep_P[m] = P
-            Phi[:, :] = np.eye(NX)
-            gyr_sum[:] = 0.0
+            if keep_epochs:
+                ep_R[m] = R
+                ep_v[m] = v
+                ep_b[m] = b
+                ep_ba[m] = ba
+                ep_P[m] = P
+            _att_bias_block(P, Ps[m])
+            for i in range(3):
+                gyr_sum[i] = 0.0
             rest_n = 0
             acc_n = 0
-        Rs[k + 1] = R
-        bs[k + 1] = b
-        _att_bias_block(P, Ps[k + 1])
+        for r in range(3):
+            for c in range(3):
+                Rs[k + 1, r, c] = R[r, c]
+            bs[k + 1, r] = b[r]
+        P_at[k + 1] = m
     m += 1
-    return (Rs, bs, Ps, ep_idx[:m], ep_R[:m], ep_v[:m], ep_b[:m], ep_ba[:m], ep_P[:m], pr_R[:m], pr_v[:m],
+    return (Rs, bs, Ps[:m], P_at, ep_idx[:m], ep_R[:m], ep_v[:m], ep_b[:m], ep_ba[:m], ep_P[:m], pr_R[:m], pr_v[:m],
             pr_b[:m], pr_ba[:m], pr_P[:m], ep_Phi[:m], scale_sum / max(n_vel, 1), scale_max, n_zupt, n_vel)
+
+
+@numba.njit(cache=True, fastmath=True)
+def _mm12(A, B, out, transpose_b):
+    """out = A @ B (or A @ B^T) for NX x NX arrays: loops the compiler vectorises (a BLAS call per
+    12x12 product costs more than the product)."""
+    for i in range(NX):
+        for j in range(NX):
+            out[i, j] = 0.0
+        for k in range(NX):
+            a = A[i, k]
+            if transpose_b:
+                for j in range(NX):
+                    out[i, j] += a * B[j, k]
+            else:
+                for j in range(NX):
+                    out[i, j] += a * B[k, j]
+
+
+@numba.njit(cache=True, fastmath=True)
+def _chol_solve(A, B, X, L):
+    """X = A^-1 B for a symmetric positive definite NX x NX A, by Cholesky (A = L L^T) and two
+    triangular solves; ``L`` is scratch."""
+    for j in range(NX):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        d = np.sqrt(max(s, 1e-300))
+        L[j, j] = d
+        for i in range(j + 1, NX):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / d
+    # Both triangular solves row by row over all NX right-hand sides at once (the inner loops run
+    # along rows: vectorised).
+    for i in range(NX):  # L Y = B
+        for c in range(NX):
+            X[i, c] = B[i, c]
+        for k in range(i):
+            f = L[i, k]
+            for c in range(NX):
+                X[i, c] -= f * X[k, c]
+        inv = 1.0 / L[i, i]
+        for c in range(NX):
+            X[i, c] *= inv
+    for i in range(NX - 1, -1, -1):  # L^T X = Y
+        for k in range(i + 1, NX):
+            f = L[k, i]
+            for c in range(NX):
+                X[i, c] -= f * X[k, c]
+        inv = 1.0 / L[i, i]
+        for c in range(NX):
+            X[i, c] *= inv
 
 
 @numba.njit(cache=True)
 def _rts(ep_R, ep_v, ep_b, ep_ba, ep_P, pr_R, pr_v, pr_b, pr_ba, pr_P, ep_Phi):
-    """Error-state RTS over the epochs: smoothed R, v, b, P at each epoch."""
+    """Error-state RTS over the epochs: smoothed R, v, b, P at each epoch. Written out with scratch
+    arrays (the numpy form's solve and products allocated at every epoch)."""
     m = ep_R.shape[0]
     sR = ep_R.copy()
     sv = ep_v.copy()
     sb = ep_b.copy()
     sba = ep_ba.copy()
-    sP = ep_P.copy()
+    sP = np.empty_like(ep_P)  # every epoch is written: the last is the forward's
+    sP[m - 1] = ep_P[m - 1]
     e = np.zeros(NX)
+    Z = np.empty((NX, NX))
+    X = np.empty((NX, NX))
+    L = np.zeros((NX, NX))
+    G = np.empty((NX, NX))
+    Dl = np.empty((NX, NX))
+    Y = np.empty((NX, NX))
+    T = np.empty((3, 3))
+    dR = np.empty((3, 3))
+    Jr = np.empty((3, 3))
+    dx = np.empty(NX)
     for j in range(m - 2, -1, -1):
         # G = P_j Phi^T (P^-_{j+1})^-1 = (P^-_{j+1}^-1 Phi P_j)^T (both covariances symmetric).
-        G = np.linalg.solve(pr_P[j + 1], ep_Phi[j + 1] @ ep_P[j]).T
-        e[0:3] = _log(pr_R[j + 1].T @ sR[j + 1])
-        e[3:6] = sv[j + 1] - pr_v[j + 1]
-        e[6:9] = sb[j + 1] - pr_b[j + 1]
-        e[9:12] = sba[j + 1] - pr_ba[j + 1]
-        dx = G @ e
-        sR[j] = ep_R[j] @ _exp(dx[0:3])
-        sv[j] = ep_v[j] + dx[3:6]
-        sb[j] = ep_b[j] + dx[6:9]
-        sba[j] = ep_ba[j] + dx[9:12]
-        Pn = ep_P[j] + G @ (sP[j + 1] - pr_P[j + 1]) @ G.T
-        sP[j] = 0.5 * (Pn + Pn.T)
+        F = ep_Phi[j + 1]  # [[A, 0, B, 0], [C, I, E, D], [0, 0, I, 0], [0, 0, 0, I]] by its blocks
+        _rows_F(F[0], F[1], F[2], F[3], F[4], ep_P[j], Z)
+        _chol_solve(pr_P[j + 1], Z, X, L)
+        for r in range(NX):
+            for c in range(NX):
+                G[r, c] = X[c, r]
+        _mTm3(pr_R[j + 1], sR[j + 1], T)
+        r3 = _log(T)
+        for i in range(3):
+            e[i] = r3[i]
+            e[3 + i] = sv[j + 1, i] - pr_v[j + 1, i]
+            e[6 + i] = sb[j + 1, i] - pr_b[j + 1, i]
+            e[9 + i] = sba[j + 1, i] - pr_ba[j + 1, i]
+        for r in range(NX):
+            s = 0.0
+            for c in range(NX):
+                s += G[r, c] * e[c]
+            dx[r] = s
+        _exp_jr_into(dx[0:3], dR, Jr)
+        _mm3(ep_R[j], dR, T)
+        for r in range(3):
+            for c in range(3):
+                sR[j, r, c] = T[r, c]
+            sv[j, r] = ep_v[j, r] + dx[3 + r]
+            sb[j, r] = ep_b[j, r] + dx[6 + r]
+            sba[j, r] = ep_ba[j, r] + dx[9 + r]
+        for r in range(NX):
+            for c in range(NX):
+                Dl[r, c] = sP[j + 1, r, c] - pr_P[j + 1, r, c]
+        _mm12(G, Dl, Y, False)
+        _mm12(Y, G, Z, True)
+        for r in range(NX):
+            for c in range(r, NX):
+                val = ep_P[j, r, c] + 0.5 * (Z[r, c] + Z[c, r])
+                sP[j, r, c] = val
+                sP[j, c, r] = val
     return sR, sv, sb, sba, sP
 
 
@@ -393,27 +595,40 @@ def _rts(ep_R, ep_v, ep_b, ep_ba, ep_P, pr_R, pr_v, pr_b, pr_ba, pr_P, ep_Phi):
 def _smoothed_samples(Rs_fwd, ep_idx, ep_R, pr_R, sR, sb, sP):
     """Full-rate smoothed attitude: the world-frame correction at each epoch (smoothed against the
     forward's filtered state there, and against its prediction at the next), interpolated linearly
-    over the samples in between and applied on the left of the forward trajectory."""
+    over the samples in between and applied on the left of the forward trajectory. The covariance
+    is the nearer epoch's: one (6, 6) per epoch and the index of each sample's."""
     n = Rs_fwd.shape[0]
-    R_out = np.zeros((n, 3, 3))
-    b_out = np.zeros((n, 3))
-    P_out = np.zeros((n, 6, 6))
+    R_out = np.empty((n, 3, 3))
+    b_out = np.empty((n, 3))
     m = ep_idx.shape[0]
-    R_out[0] = sR[0]
+    P_out = np.empty((m, 6, 6))
+    P_at = np.empty(n, np.int32)
+    for j in range(m):
+        _att_bias_block(sP[j], P_out[j])
+    for r in range(3):
+        for c in range(3):
+            R_out[0, r, c] = sR[0, r, c]
+        b_out[0, r] = sb[0, r]
+    P_at[0] = 0
     dR = np.zeros((3, 3))
     Jr = np.zeros((3, 3))
+    T = np.zeros((3, 3))
     cw = np.zeros(3)
+    c0 = np.zeros(3)
+    c1 = np.zeros(3)
     for j in range(m - 1):
         i0 = ep_idx[j]
         i1 = ep_idx[j + 1]
-        c0 = ep_R[j] @ _log(ep_R[j].T @ sR[j])  # world frame
-        c1 = pr_R[j + 1] @ _log(pr_R[j + 1].T @ sR[j + 1])
-        for i in range(i0, i1 + 1):
+        _mTm3(ep_R[j], sR[j], T)
+        _mv3(ep_R[j], _log(T), c0)  # world frame
+        _mTm3(pr_R[j + 1], sR[j + 1], T)
+        _mv3(pr_R[j + 1], _log(T), c1)
+        for i in range(i0 + 1, i1 + 1):
             lam = (i - i0) / max(i1 - i0, 1)
             if i == i1:
-                R_out[i] = sR[j + 1]
-            elif i == i0:
-                R_out[i] = sR[j]
+                for r in range(3):
+                    for c in range(3):
+                        R_out[i, r, c] = sR[j + 1, r, c]
             else:
                 for k in range(3):
                     cw[k] = (1.0 - lam) * c0[k] + lam * c1[k]
@@ -421,9 +636,10 @@ def _smoothed_samples(Rs_fwd, ep_idx, ep_R, pr_R, sR, sb, sP):
                 for r in range(3):
                     for c in range(3):
                         R_out[i, r, c] = dR[r, 0] * Rs_fwd[i, 0, c] + dR[r, 1] * Rs_fwd[i, 1, c] + dR[r, 2] * Rs_fwd[i, 2, c]
-            b_out[i] = (1.0 - lam) * sb[j] + lam * sb[j + 1]
-            _att_bias_block(sP[j] if lam < 0.5 else sP[j + 1], P_out[i])
-    return R_out, b_out, P_out
+            for r in range(3):
+                b_out[i, r] = (1.0 - lam) * sb[j, r] + lam * sb[j + 1, r]
+            P_at[i] = j if lam < 0.5 else j + 1
+    return R_out, b_out, P_out, P_at
 
 
 def run_ahrs(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.ndarray, b0: np.ndarray,
@@ -457,14 +673,15 @@ def run_ahrs(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.ndarr
                    float(noise.white**2), bool(config.adaptive), float(config.adapt_time_s), float(config.adapt_cap),
                    float(config.accel_bias_walk**2), bool(config.accel_bias_consider), float(config.velocity_sigma**2),
                    bool(config.adapt_spectral), float(config.adapt_lowpass_s),
-                   float(config.heading_noise**2) if heading else 0.0, not heading)
-    (Rs, bs, Ps, ep_idx, ep_R, ep_v, ep_b, ep_ba, ep_P, pr_R, pr_v, pr_b, pr_ba, pr_P, ep_Phi,
+                   float(config.heading_noise**2) if heading else 0.0, not heading, bool(smooth))
+    (Rs, bs, Ps, P_at, ep_idx, ep_R, ep_v, ep_b, ep_ba, ep_P, pr_R, pr_v, pr_b, pr_ba, pr_P, ep_Phi,
      s_mean, s_max, n_zupt, n_vel) = out
-    fwd = FilterOutput(Rs, bs, Ps, 0, 0, int(n_vel), int(n_zupt), float(s_mean), 1.0, float(s_max), 1.0)
+    fwd = FilterOutput(Rs, bs, Ps, 0, 0, int(n_vel), int(n_zupt), float(s_mean), 1.0, float(s_max), 1.0, P_at=P_at)
     smoothed = None
     if smooth:
         sR, _, sb, _, sP = _rts(ep_R, ep_v, ep_b, ep_ba, ep_P, pr_R, pr_v, pr_b, pr_ba, pr_P, ep_Phi)
-        R_s, b_s, P_s = _smoothed_samples(Rs, ep_idx, ep_R, pr_R, sR, sb, sP)
-        smoothed = FilterOutput(R_s, b_s, P_s, 0, 0, int(n_vel), int(n_zupt), float(s_mean), 1.0, float(s_max), 1.0)
+        R_s, b_s, P_s, P_s_at = _smoothed_samples(Rs, ep_idx, ep_R, pr_R, sR, sb, sP)
+        smoothed = FilterOutput(R_s, b_s, P_s, 0, 0, int(n_vel), int(n_zupt), float(s_mean), 1.0, float(s_max), 1.0,
+                                P_at=P_s_at)
     return AhrsResult(fwd, smoothed, float(s_mean), float(s_max), int(n_zupt), int(n_vel))
 

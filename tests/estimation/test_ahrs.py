@@ -76,7 +76,7 @@ def test_a_still_imu_at_a_known_tilt_is_found_and_its_bias_with_it():
         err = tilt_deg(out.R, np.repeat(R_true[None], n, axis=0))
         assert err[int(5 * RATE):].max() < 0.1  # a few seconds of rest settle it (measured 0.05)
         np.testing.assert_allclose(out.bias[-1], bias, atol=2e-4)
-    assert res.zupt_updates > 1000 and res.velocity_updates == 0
+    assert res.zupt_updates >= 60 / AhrsConfig().update_interval_s - 1 and res.velocity_updates == 0  # every epoch
 
 
 def test_accelerated_motion_keeps_the_tilt_and_the_smoother_improves_on_the_forward_pass():
