@@ -2,8 +2,8 @@
 
     python benchmarks/bench_fuse.py [FLIGHT_DIR [FLOW_DIR]]  (default: data/flights/flight and
                                                               data/flow/flight, from make demo)
-Side by side on the same data: the peer AHRS baselines VQF (C++ batch call) and imufusion (one Python
-call per sample, its only API).
+Side by side on the same data: the peer AHRS baselines VQF (C++ batch call, raw and through our
+wrapper), offline VQF, and imufusion (one Python call per sample, its only API).
 The demo flight's IMU is repeated 10 times (30 min at 200 Hz) so that timings are not start-up.
 """
 
@@ -72,6 +72,21 @@ def main() -> None:
         combine_two_filters(fwd, bwd, cfg.accel_tilt_floor_rad)
         best = max(best, T.size / (time.perf_counter() - t0))
     print(f"  {'fused_smoothed (fwd+bwd+comb.)':30s} {best / 1e6:6.2f} M samples/s")
+    try:  # the peers' own calls, without our wrappers' heading alignment: the issue's references
+        from vqf import VQF, offlineVQF
+
+        dt = float(np.median(np.diff(T))) * 1e-9
+        Gc, Ac = np.ascontiguousarray(G), np.ascontiguousarray(A)
+        for name, fn in (("VQF.updateBatch (raw)", lambda: VQF(dt).updateBatch(Gc, Ac)),
+                         ("vqf.offlineVQF (raw)", lambda: offlineVQF(Gc, Ac, None, dt))):
+            best = 0.0
+            for _ in range(3):
+                t0 = time.perf_counter()
+                fn()
+                best = max(best, T.size / (time.perf_counter() - t0))
+            print(f"  {name:30s} {best / 1e6:6.2f} M samples/s")
+    except ImportError:
+        pass
     from pipeline.estimation.peers import run_imufusion, run_vqf, run_vqf_offline
 
     for name, fn in (("vqf (peer)", run_vqf), ("vqf_offline (peer)", run_vqf_offline), ("imufusion (peer)", run_imufusion)):

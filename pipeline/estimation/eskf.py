@@ -164,6 +164,18 @@ def _log(R):
 
 
 @numba.njit(cache=True)
+def _log_into(R, out):
+    """_log written into ``out`` (no allocation)."""
+    c = (R[0, 0] + R[1, 1] + R[2, 2] - 1.0) * 0.5
+    c = min(1.0, max(-1.0, c))
+    th = np.arccos(c)
+    s = 0.5 if th < 1e-7 else th / (2.0 * np.sin(th))
+    out[0] = (R[2, 1] - R[1, 2]) * s
+    out[1] = (R[0, 2] - R[2, 0]) * s
+    out[2] = (R[1, 0] - R[0, 1]) * s
+
+
+@numba.njit(cache=True)
 def _jr(v):
     """Right Jacobian of SO(3) (maps a body-rate perturbation to the rotation increment)."""
     th = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
@@ -402,13 +414,14 @@ def _quad3(y, Si):
 @numba.njit(cache=True)
 def _apply(R, b, P, y, C, Sy, gate):
     """Kalman update given the innovation y, its covariance Sy and the state-innovation covariance C (9, 3):
-    K = C Sy^-1, P <- P - K C^T (in place, kept symmetric); ``b`` holds both biases (gyro, accel). Rejected (nothing changed) when
-    y^T Sy^-1 y > gate. Written out in loops: at 20 flow pairs a second, small BLAS/LAPACK calls
+    K = C Sy^-1, P <- P - K C^T (R, b, P in place, P kept symmetric); ``b`` holds both biases (gyro, accel);
+    returns (used, d2). Rejected (nothing changed) when y^T Sy^-1 y > gate. In place, never returned:
+    in numba every array reassigned in a loop costs reference counting at each iteration. Written out in loops: at 20 flow pairs a second, small BLAS/LAPACK calls
     cost more than the rest of the filter."""
     Si = _inv3(Sy, np.empty((3, 3)))
     d2 = _quad3(y, Si)
     if d2 > gate:
-        return R, b, P, False, d2
+        return False, d2
     nx = P.shape[0]
     K = np.empty((nx, 3))
     dx = np.zeros(nx)
@@ -428,7 +441,7 @@ def _apply(R, b, P, y, C, Sy, gate):
             w = P[c, r] - (K[c, 0] * C[r, 0] + K[c, 1] * C[r, 1] + K[c, 2] * C[r, 2])
             P[r, c] = 0.5 * (v + w)
             P[c, r] = P[r, c]
-    return R, b, P, True, d2
+    return True, d2
 
 
 @numba.njit(cache=True)
@@ -516,7 +529,7 @@ def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, a
         for i in range(3):
             H[i, 3 + i] = 1.0
             zr[i, i] = zr_var
-        R, b, P, used, d2 = _update(R, b, P, pend_w - b[0:3], H, zr, 1e9)
+        _update(R, b, P, pend_w - b[0:3], H, zr, 1e9)
     used = False
     if pend_acc:
         # The specific force's direction, its accelerometer bias removed, in the current body frame.
@@ -553,10 +566,10 @@ def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, a
             scale = _adapt_noise(adapt, d2n, 2.0, adapt_weight, HUBER_K, adapt_cap)
         for i in range(3):
             S0[i, i] += scale * accel_sigma**2
-        R, b, P, used, d2 = _apply(R, b, P, y, C, S0, accel_gate)
+        used, d2 = _apply(R, b, P, y, C, S0, accel_gate)
         if used:
-            P = _tilt_floor(R, P, tilt_floor2)
-    return R, b, P, used
+            _tilt_floor(R, P, tilt_floor2)
+    return used
 
 
 @numba.njit(cache=True)
@@ -565,21 +578,21 @@ def _apply_waiting(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, p
                    cam_gate, counts, updates, k, t_now, last_cam):
     """Every measurement that waited (zero rate, gravity, camera tilt), applied now that no flow pair
     is open; ``counts`` (zero rate, gravity used, camera used, camera rejected) and ``updates[k]`` are
-    updated in place. Returns R, b, P and the time of the last camera tilt update."""
+    updated in place, and R, b, P. Returns the time of the last camera tilt update."""
     if pend_acc or pend_zr:
-        R, b, P, used = _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, accel_sigma, H,
-                                       tilt_floor2, adapt, adapt_on, adapt_weight, accel_gate, adapt_cap)
+        used = _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, accel_sigma, H,
+                              tilt_floor2, adapt, adapt_on, adapt_weight, accel_gate, adapt_cap)
         counts[0] += pend_zr
         counts[1] += used
         updates[k] |= (1 if used else 0) | (4 if pend_zr else 0)
     if pend_cam:
-        R, b, P, used, d2 = _apply_camera_tilt(R, b, P, cam_f, cam_C, R_pend_cam, H, cam_floor2, cam_gate)
+        used, d2 = _apply_camera_tilt(R, b, P, cam_f, cam_C, R_pend_cam, H, cam_floor2, cam_gate)
         counts[2] += used
         counts[3] += not used
         if used:
             updates[k] |= 2
             last_cam = t_now
-    return R, b, P, last_cam
+    return last_cam
 
 
 @numba.njit(cache=True)
@@ -646,6 +659,11 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
     FSi = np.zeros((3, 3))
     FS = np.zeros((3, 3))
     FC = np.zeros((9, 3))
+    FRm = np.zeros((3, 3))  # the pair's measurement noise
+    fy = np.zeros(3)  # the pair's innovation
+    facc = np.zeros(3)  # a gravity window's mean specific force
+    cdR = np.zeros((3, 3))  # a camera tilt's rotation to the step's end
+    cJr = np.zeros((3, 3))
     FR = np.zeros((3, 3))  # the predicted relative rotation, the measured one and their difference
     FM = np.zeros((3, 3))
     FD = np.zeros((3, 3))
@@ -705,12 +723,12 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
                     _mTm3(R_clone, R, FR)
                     _exp_jr_into(flow_r[j], FM, FU)
                     _mTm3(FR, FM, FD)
-                    y = _log(FD)
-                    fr = flow_r[j]
-                    rot = np.sqrt(fr[0] * fr[0] + fr[1] * fr[1] + fr[2] * fr[2])
-                    Rm = flow_cov[j].copy()
-                    for i in range(3):
-                        Rm[i, i] += flow_floor**2 + (flow_scale_error * rot) ** 2
+                    _log_into(FD, fy)
+                    rot = np.sqrt(flow_r[j, 0] ** 2 + flow_r[j, 1] ** 2 + flow_r[j, 2] ** 2)
+                    for r in range(3):
+                        for c in range(3):
+                            FRm[r, c] = flow_cov[j, r, c]
+                        FRm[r, r] += flow_floor**2 + (flow_scale_error * rot) ** 2
                     # T = J Pbb0; JPJ = T J^T; C = [R01^T P0b J^T + JPJ + Sig ; T^T] (Pbb0 symmetric).
                     _mm3(J, Pbb0, FT)
                     _mm3T(FT, J, FJPJ)
@@ -725,14 +743,14 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
                     for r in range(3):
                         for c in range(3):
                             FS[r, c] = 0.5 * (FJPJ[r, c] + FJPJ[c, r] + Sig[r, c] + Sig[c, r]
-                                              + Rm[r, c] + Rm[c, r])
-                    C = FC
-                    Sy = FS
+                                              + FRm[r, c] + FRm[c, r])
                     if adapt_on:
-                        d2n = _quad3(y, _inv3(Sy, FSi))
+                        d2n = _quad3(fy, _inv3(FS, FSi))
                         scale = _adapt_noise(adapt_flow, d2n, 3.0, adapt_w_flow, 0.0, adapt_cap)
-                        Sy = Sy + (scale - 1.0) * Rm
-                    R, b, P, used, d2 = _apply(R, b, P, y, C, Sy, flow_gate)
+                        for r in range(3):
+                            for c in range(3):
+                                FS[r, c] += (scale - 1.0) * FRm[r, c]
+                    used, d2 = _apply(R, b, P, fy, FC, FS, flow_gate)
                     if used:
                         n_flow_used += 1
                         updates[k + 1] |= 8
@@ -746,7 +764,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
                             rejected_run = 0
                 pre_on = False
                 j += 1
-                R, b, P, last_cam = _apply_waiting(
+                last_cam = _apply_waiting(
                     R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend, pend_cam, cam_f, cam_C,
                     R_pend_cam, accel_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate, adapt_cap,
                     cam_floor2, cam_gate, counts, updates, k + 1, t_evt, last_cam)
@@ -771,14 +789,16 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
             still_n += still[k + 1]
             acc_n += 1
         if use_accel and acc_n >= accel_every:
-            f = acc_sum / acc_n
+            for i in range(3):
+                facc[i] = acc_sum[i] / acc_n
             if still_n == acc_n:
                 # Motionless: the mean gyro reading over the window is the bias (white noise N^2 / T).
                 dtw = (t_ns[k + 1] - t_ns[k + 1 - acc_n]) * 1e-9
-                pend_w[:] = gyr_sum / acc_n
+                for i in range(3):
+                    pend_w[i] = gyr_sum[i] / acc_n
                 pend_zr_var = q_white / max(dtw, 1e-6)
                 pend_zr = True
-            fn = np.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+            fn = np.sqrt(facc[0] * facc[0] + facc[1] * facc[1] + facc[2] * facc[2])
             # The rate that matters is the tilt's (world x, y): a turn about the vertical (a yaw spin in
             # a hover) leaves gravity where it was, and it is what makes the accelerometer bias seen
             # (the bias turns with the body, gravity does not).
@@ -789,7 +809,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
             # Gravity is fixed in the world: a specific-force direction that moved in the world frame
             # since the last window (the body's rotation taken out by the gyro) is an acceleration.
             for i in range(3):
-                WA[i] = f[i] / fn
+                WA[i] = facc[i] / fn
             _mv3(R, WA, fw)
             # Against the mean of the last CHANGE_WINDOWS windows: a half-second baseline sees an
             # acceleration begin or end while the vibration left in each window averages down.
@@ -799,14 +819,15 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
                     WB[i] += fw_ring[r, i]
             nr = np.sqrt(WB[0] * WB[0] + WB[1] * WB[1] + WB[2] * WB[2])
             steady = ring_n >= fw_ring.shape[0] and (fw[0] * WB[0] + fw[1] * WB[1] + fw[2] * WB[2]) > cos_change_gate * nr
-            fw_ring[ring_i] = fw
+            for i in range(3):
+                fw_ring[ring_i, i] = fw[i]
             ring_i = (ring_i + 1) % fw_ring.shape[0]
             ring_n += 1
             # In motion the camera's vertical, when it has one, supersedes the specific force's (which
             # carries every acceleration); at rest the specific force is gravity itself.
             camera_holds = still_n < acc_n and tb - last_cam <= cam_hold_ns
             if abs(fn - GRAVITY) < accel_gate_g * GRAVITY and wn < accel_gate_rate and steady and not camera_holds:
-                pend_f[:] = f  # the mean specific force: its bias is removed when it is applied
+                pend_f[:] = facc  # the mean specific force: its bias is removed when it is applied
                 R_pend[:, :] = R
                 pend_acc = True
             acc_sum[:] = 0.0
@@ -815,9 +836,13 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
             acc_n = 0
         while ci < mc and cam_t[ci] <= tb:
             # Rotated from its instant to the step's end by the gyro (the two are < 1 step apart).
-            dRc = _exp((gyro[k + 1] - b[0:3]) * ((tb - cam_t[ci]) * 1e-9))
-            cam_f[:] = dRc.T @ cam_up[ci]
-            cam_C[:, :] = dRc.T @ cam_cov[ci] @ dRc
+            hc = (tb - cam_t[ci]) * 1e-9
+            for i in range(3):
+                WB[i] = (gyro[k + 1, i] - b[i]) * hc
+            _exp_jr_into(WB, cdR, cJr)
+            _mTv3(cdR, cam_up[ci], cam_f)
+            _mTm3(cdR, cam_cov[ci], cJr)
+            _mm3(cJr, cdR, cam_C)
             R_pend_cam[:, :] = R
             pend_cam = True
             ci += 1
@@ -825,7 +850,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
             _flush(P, R, R_e0, EB, ep, q_bias, q_abias, pre_on, J, Sig, S, L)
             dirty = True
         if not pre_on and (pend_acc or pend_zr or pend_cam):
-            R, b, P, last_cam = _apply_waiting(
+            last_cam = _apply_waiting(
                 R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend, pend_cam, cam_f, cam_C, R_pend_cam,
                 accel_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate, adapt_cap, cam_floor2,
                 cam_gate, counts, updates, k + 1, tb, last_cam)

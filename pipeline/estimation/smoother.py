@@ -28,7 +28,7 @@ import numba
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, _exp, _log, _mm3, _tilt_floor, run_filter
+from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, _exp_jr_into, _log, _mm3, _tilt_floor, run_filter
 
 
 UNKNOWN_HEADING_VAR = 1e4  # [rad^2]: no heading information (1e8 times a 1-deg variance)
@@ -63,12 +63,13 @@ def run_backward(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R_end: n
     forward's conventions (bias b, not -b). ``R_end, b_end, P_end`` are its prior at the last sample."""
     res = run_filter(-t_ns[::-1], -gyro[::-1], accel[::-1], R_end, -b_end, _negated_bias(P_end), noise, config,
                      reverse_flow(flow), None if still is None else still[::-1])
-    res = res.per_sample()  # the combination pairs the two passes sample by sample
+    # Per-epoch covariances reverse with their index (sample k keeps its own): no per-sample copy.
+    P_at = None if res.P_at is None else (res.P.shape[0] - 1 - res.P_at[::-1]).astype(np.int32)
     return FilterOutput(res.R[::-1].copy(), -res.bias[::-1], _negated_bias(res.P[::-1]), res.flow_used,
                         res.flow_rejected, res.accel_used, res.zero_rate_used, res.accel_noise_scale,
                         res.flow_noise_scale, camera_tilt_used=res.camera_tilt_used,
                         camera_tilt_rejected=res.camera_tilt_rejected,
-                        updates=None if res.updates is None else res.updates[::-1].copy())
+                        updates=None if res.updates is None else res.updates[::-1].copy(), P_at=P_at)
 
 
 @numba.njit(cache=True)
@@ -115,11 +116,15 @@ def _mm6(A, B, out, transpose_b):
 
 
 @numba.njit(cache=True)
-def _combine(Rf, bf, Pf, Rb, bb, Pb_in, tilt_floor2, keep_heading, unknown_heading_var):
+def _combine(Rf, bf, Pf, f_at, Rb, bb, Pb_in, b_at, tilt_floor2, keep_heading, unknown_heading_var):
+    """``Pf[f_at[k]]``, ``Pb_in[b_at[k]]``: the passes' covariances at sample k (one per epoch)."""
     n = Rf.shape[0]
     R = np.empty_like(Rf)
     bias = np.empty_like(bf)
-    P = np.empty_like(Pf)
+    P = np.empty((n, 6, 6))
+    dx = np.empty(6)
+    dR = np.empty((3, 3))
+    Jr = np.empty((3, 3))
     d = np.empty(6)
     Pb = np.empty((6, 6))
     S = np.empty((6, 6))
@@ -133,9 +138,11 @@ def _combine(Rf, bf, Pf, Rb, bb, Pb_in, tilt_floor2, keep_heading, unknown_headi
     A3 = np.empty((3, 3))
     B3 = np.empty((3, 3))
     for k in range(n):
+        fk = f_at[k]
+        bk = b_at[k]
         for i in range(6):
             for j in range(6):
-                Pfk[i, j] = Pf[k, i, j]
+                Pfk[i, j] = Pf[fk, i, j]
         for i in range(3):
             for j in range(3):
                 A3[i, j] = Rf[k, j, i]
@@ -147,13 +154,13 @@ def _combine(Rf, bf, Pf, Rb, bb, Pb_in, tilt_floor2, keep_heading, unknown_headi
         u = Rb[k, 2, :]  # world up in the backward body axes (third row of R_b)
         for i in range(6):
             for j in range(6):
-                Pb[i, j] = Pb_in[k, i, j]
+                Pb[i, j] = Pb_in[bk, i, j]
         for i in range(3):
             for j in range(3):
                 Pb[i, j] += unknown_heading_var * u[i] * u[j]
         for i in range(6):
             for j in range(6):
-                S[i, j] = 0.5 * (Pf[k, i, j] + Pb[i, j] + Pf[k, j, i] + Pb[j, i])
+                S[i, j] = 0.5 * (Pfk[i, j] + Pb[i, j] + Pfk[j, i] + Pb[j, i])
         _solve6(S, Pfk, X)  # X = S^-1 P_f, so K = P_f S^-1 = X^T (both symmetric)
         for i in range(6):
             for j in range(6):
@@ -183,12 +190,16 @@ def _combine(Rf, bf, Pf, Rb, bb, Pb_in, tilt_floor2, keep_heading, unknown_headi
         for i in range(6):
             for j in range(6):
                 P[k, i, j] = 0.5 * (Pk[i, j] + Pk[j, i])
-        dx = np.zeros(6)
         for i in range(6):
+            s = 0.0
             for j in range(6):
-                dx[i] += K[i, j] * d[j]
-        _mm3(Rf[k], _exp(dx[0:3]), A3)
-        R[k] = A3
+                s += K[i, j] * d[j]
+            dx[i] = s
+        _exp_jr_into(dx[0:3], dR, Jr)
+        _mm3(Rf[k], dR, A3)
+        for i in range(3):
+            for j in range(3):
+                R[k, i, j] = A3[i, j]
         for i in range(3):
             bias[k, i] = bf[k, i] + dx[3 + i]
         if tilt_floor2 > 0.0:
@@ -212,8 +223,10 @@ def combine_two_filters(fwd: FilterOutput, bwd: FilterOutput, tilt_floor_rad: fl
     simulated kinds); the covariance then follows the gain actually used (Joseph form, valid for any
     gain). One numba loop over the samples (6x6 algebra each)."""
     c = np.ascontiguousarray
-    fwd, bwd = fwd.per_sample(), bwd.per_sample()
-    R, bias, P = _combine(c(fwd.R), c(fwd.bias), c(fwd.P), c(bwd.R), c(bwd.bias), c(bwd.P),
+    def at(out: FilterOutput) -> np.ndarray:
+        return np.arange(out.R.shape[0], dtype=np.int32) if out.P_at is None else c(out.P_at, dtype=np.int32)
+
+    R, bias, P = _combine(c(fwd.R), c(fwd.bias), c(fwd.P), at(fwd), c(bwd.R), c(bwd.bias), c(bwd.P), at(bwd),
                           float(tilt_floor_rad**2), bool(keep_forward_heading), float(UNKNOWN_HEADING_VAR))
     return FilterOutput(R, bias, P, fwd.flow_used + bwd.flow_used,
                         fwd.flow_rejected + bwd.flow_rejected, fwd.accel_used + bwd.accel_used,
