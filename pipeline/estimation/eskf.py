@@ -458,18 +458,21 @@ def _tilt_floor(R, P, floor2):
     """Raise the world-x/y (tilt) variance of the attitude error (body frame, P[0:3, 0:3] of any state
     size) to floor2 where it is below: P += R^T D R, D the shortfall of (R P R^T)'s first two
     diagonal terms. Written out (no allocation): the smoother applies it at every sample."""
-    add = np.zeros(2)
+    add0 = 0.0
+    add1 = 0.0
     for w in range(2):
         v = 0.0  # (R P R^T)[w, w] = R[w, :] P R[w, :]^T
         for i in range(3):
             for j in range(3):
                 v += R[w, i] * P[i, j] * R[w, j]
-        add[w] = max(floor2 - v, 0.0)
-    for w in range(2):
-        if add[w] > 0.0:
-            for i in range(3):
-                for j in range(3):
-                    P[i, j] += add[w] * R[w, i] * R[w, j]
+        if w == 0:
+            add0 = max(floor2 - v, 0.0)
+        else:
+            add1 = max(floor2 - v, 0.0)
+    if add0 > 0.0 or add1 > 0.0:
+        for i in range(3):
+            for j in range(3):
+                P[i, j] += add0 * R[0, i] * R[0, j] + add1 * R[1, i] * R[1, j]
     return P
 
 

@@ -28,7 +28,7 @@ import numba
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, _exp_jr_into, _log, _mm3, _tilt_floor, run_filter
+from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, _exp_jr_into, _log_into, _tilt_floor, run_filter
 
 
 UNKNOWN_HEADING_VAR = 1e4  # [rad^2]: no heading information (1e8 times a 1-deg variance)
@@ -73,11 +73,13 @@ def run_backward(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R_end: n
 
 
 @numba.njit(cache=True)
-def _solve6(S, B, X):
+def _solve6(S, B, X, A):
     """X = S^-1 B for a 6x6 S (Gaussian elimination with partial pivoting, on copies): the batched
     numpy solve and the einsums around it cost ~5 us a sample, this loop a fraction of one."""
-    A = S.copy()
-    X[:, :] = B
+    for i in range(6):
+        for j in range(6):
+            A[i, j] = S[i, j]
+            X[i, j] = B[i, j]
     for c in range(6):
         p = c
         for r in range(c + 1, 6):
@@ -137,21 +139,24 @@ def _combine(Rf, bf, Pf, f_at, Rb, bb, Pb_in, b_at, tilt_floor2, keep_heading, u
     Pfk = np.empty((6, 6))
     A3 = np.empty((3, 3))
     B3 = np.empty((3, 3))
+    r = np.empty(3)
+    u = np.empty(3)
+    SA = np.empty((6, 6))  # _solve6's scratch
+    # No array is reassigned or sliced inside the loop: numba reference-counts each at every iteration.
     for k in range(n):
         fk = f_at[k]
         bk = b_at[k]
         for i in range(6):
             for j in range(6):
                 Pfk[i, j] = Pf[fk, i, j]
-        for i in range(3):
+        for i in range(3):  # B3 = Rf^T Rb
             for j in range(3):
-                A3[i, j] = Rf[k, j, i]
-        _mm3(A3, Rb[k], B3)
-        r = _log(B3)
+                B3[i, j] = Rf[k, 0, i] * Rb[k, 0, j] + Rf[k, 1, i] * Rb[k, 1, j] + Rf[k, 2, i] * Rb[k, 2, j]
+        _log_into(B3, r)
         for i in range(3):
             d[i] = r[i]
             d[3 + i] = bb[k, i] - bf[k, i]
-        u = Rb[k, 2, :]  # world up in the backward body axes (third row of R_b)
+            u[i] = Rb[k, 2, i]  # world up in the backward body axes (third row of R_b)
         for i in range(6):
             for j in range(6):
                 Pb[i, j] = Pb_in[bk, i, j]
@@ -161,7 +166,7 @@ def _combine(Rf, bf, Pf, f_at, Rb, bb, Pb_in, b_at, tilt_floor2, keep_heading, u
         for i in range(6):
             for j in range(6):
                 S[i, j] = 0.5 * (Pfk[i, j] + Pb[i, j] + Pfk[j, i] + Pb[j, i])
-        _solve6(S, Pfk, X)  # X = S^-1 P_f, so K = P_f S^-1 = X^T (both symmetric)
+        _solve6(S, Pfk, X, SA)  # X = S^-1 P_f, so K = P_f S^-1 = X^T (both symmetric)
         for i in range(6):
             for j in range(6):
                 K[i, j] = X[j, i]
@@ -189,21 +194,26 @@ def _combine(Rf, bf, Pf, f_at, Rb, bb, Pb_in, b_at, tilt_floor2, keep_heading, u
                     Pk[i, j] = Pfk[i, j] - T[i, j]
         for i in range(6):
             for j in range(6):
-                P[k, i, j] = 0.5 * (Pk[i, j] + Pk[j, i])
+                T2[i, j] = 0.5 * (Pk[i, j] + Pk[j, i])
         for i in range(6):
             s = 0.0
             for j in range(6):
                 s += K[i, j] * d[j]
             dx[i] = s
-        _exp_jr_into(dx[0:3], dR, Jr)
-        _mm3(Rf[k], dR, A3)
+        for i in range(3):
+            r[i] = dx[i]
+        _exp_jr_into(r, dR, Jr)
         for i in range(3):
             for j in range(3):
+                A3[i, j] = Rf[k, i, 0] * dR[0, j] + Rf[k, i, 1] * dR[1, j] + Rf[k, i, 2] * dR[2, j]
                 R[k, i, j] = A3[i, j]
         for i in range(3):
             bias[k, i] = bf[k, i] + dx[3 + i]
         if tilt_floor2 > 0.0:
-            _tilt_floor(A3, P[k], tilt_floor2)  # the filters' floor, kept in the combination
+            _tilt_floor(A3, T2, tilt_floor2)  # the filters' floor, kept in the combination
+        for i in range(6):
+            for j in range(6):
+                P[k, i, j] = T2[i, j]
     return R, bias, P
 
 
