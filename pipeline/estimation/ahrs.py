@@ -320,6 +320,16 @@ def _update(R, v, b, ba, P, y, o, rm, consider, no_heading, K, X):
             P[r, c] = P[c, r]
 
 
+@numba.njit(cache=True, inline="always")
+def _keep_state(m, R, v, b, ba, P, oR, ov, ob, oba, oP):
+    """The state and covariance stored as epoch ``m`` of the output arrays (the RTS smoother's)."""
+    oR[m] = R
+    ov[m] = v
+    ob[m] = b
+    oba[m] = ba
+    oP[m] = P
+
+
 # fastmath (contraction, reassociation) on the per-sample loop: 7 % faster; results equal to ~1e-9 deg.
 @numba.njit(cache=True, fastmath=True)
 def _forward(t_ns, gyro, accel, R0, v0, b0, P0, q_ang, q_vel, q_bias, motion_q, rest, every, vel_var, zupt_var,
@@ -410,11 +420,7 @@ def _forward(t_ns, gyro, accel, R0, v0, b0, P0, q_ang, q_vel, q_bias, motion_q, 
             m += 1
             ep_idx[m] = k + 1
             if keep_epochs:
-                pr_R[m] = R
-                pr_v[m] = v
-                pr_b[m] = b
-                pr_ba[m] = ba
-                pr_P[m] = P
+                _keep_state(m, R, v, b, ba, P, pr_R, pr_v, pr_b, pr_ba, pr_P)
                 ep_Phi[m] = Phi
             dtw = (t_ns[k + 1] - t_ns[k + 1 - acc_n]) * 1e-9
             if rest_n == acc_n:
@@ -455,11 +461,7 @@ def _forward(t_ns, gyro, accel, R0, v0, b0, P0, q_ang, q_vel, q_bias, motion_q, 
                 _update(R, v, b, ba, P, y, 3, base * scale, consider, no_heading, K, X)
                 n_vel += 1
             if keep_epochs:
-                ep_R[m] = R
-                ep_v[m] = v
-                ep_b[m] = b
-                ep_ba[m] = ba
-                ep_P[m] = P
+                _keep_state(m, R, v, b, ba, P, ep_R, ep_v, ep_b, ep_ba, ep_P)
             _att_bias_block(P, Ps[m])
             for i in range(3):
                 gyr_sum[i] = 0.0
