@@ -19,7 +19,7 @@ from pipeline.errors import FlightfuseError
 from pipeline.report.flow_plot import plot_flow_quality
 from pipeline.tables import atomic_path, write_table
 from pipeline.vision.decode import to_gray
-from pipeline.vision.flow import CameraModel, FlowConfig, compute_flow, finish_flow, measure_pairs
+from pipeline.vision.flow import CameraModel, FlowConfig, compute_flow, finish_flow, measure_pairs, measure_vignetting
 from pipeline.vision.gyro_prior import GyroAttitude, TiltPrior, initial_tilt, static_bias
 from stages.common import file_digest, flight_key, flight_logs, is_current, load_params, prune, run_flights, run_stage, write_key
 
@@ -79,9 +79,10 @@ def iter_frames(path: Path, undecodable: list[int], span: tuple[int, int] | None
             yield int(c["t_ns"][i]), img
 
 
-def _measure_span(frames_path: Path, span: tuple[int, int], model, gyro, cfg, tilt, still):
+def _measure_span(frames_path: Path, span: tuple[int, int], model, gyro, cfg, tilt, still, vignetting):
     undecodable: list[int] = []
-    return measure_pairs(iter_frames(frames_path, undecodable, span), model, gyro, cfg, None, tilt, still), undecodable
+    return (measure_pairs(iter_frames(frames_path, undecodable, span), model, gyro, cfg, None, tilt, still, vignetting),
+            undecodable)
 
 
 SPAN_FRAMES = 1200  # frames per independently tracked span (60 s at 20 fps)
@@ -129,9 +130,12 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
     # flow.parquet on 2 cores and on 64 (only the number of threads working through them differs).
     n_spans = max(1, int(np.ceil((n_frames - 1) / SPAN_FRAMES)))
     workers = min(workers or os.cpu_count() or 1, n_spans)
+    # The vignetting once for the flight, over its first moving frames (tracking only: ~2 % of the
+    # stage), so that every span is flattened from its first frame.
+    vignetting = measure_vignetting(iter_frames(frames_path, []), model, gyro, cfg)
     if n_spans == 1:
         res = compute_flow(iter_frames(frames_path, undecodable), model, gyro, cfg, progress=progress, tilt=tilt,
-                           still=still)
+                           still=still, vignetting=vignetting)
     else:
         # Spans of the frame sequence measured concurrently in threads: OpenCV releases the GIL in
         # decoding, tracking and fitting (1.4x on 2 cores on the demo flight; spawned processes were
@@ -140,7 +144,8 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
         bounds = np.minimum(np.arange(n_spans + 1) * SPAN_FRAMES, n_frames - 1)
         spans = [(int(bounds[k]), int(bounds[k + 1])) for k in range(n_spans)]
         with ThreadPoolExecutor(workers) as pool:
-            parts = list(pool.map(lambda sp: _measure_span(frames_path, sp, model, gyro, cfg, tilt, still), spans))
+            parts = list(pool.map(lambda sp: _measure_span(frames_path, sp, model, gyro, cfg, tilt, still, vignetting),
+                                  spans))
         undecodable = [t for part in parts for t in part[1]]
         res = finish_flow([r for part in parts for r in part[0]], model, gyro, cfg)
     if res.t0_ns.size == 0:
@@ -162,7 +167,7 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
         "time_offset_estimate_sigma_s": None if not np.isfinite(res.time_offset_sigma_s) else res.time_offset_sigma_s,
         "camera_yaml_timeshift_s": model.timeshift_s, "tilt_prior": tilt is not None,
         "undecodable_frames": len(undecodable),
-        "vignetting_log_coeffs": res.vignetting,  # per span: log V = a x^2 + b y^2 + c r^4 (pipeline.vision.vignetting)
+        "vignetting_log_coeffs": res.vignetting,  # the flight's (stage: one first pass): log V = a x^2 + b y^2 + c r^4 (pipeline.vision.vignetting)
         "frame": "body FLU; rotation vector of R_b0b1 (body at t1 relative to body at t0); times on the IMU clock",
     }
     write_table(pa.table(keyframe_columns(res.keyframes)), out / "keyframes.parquet", KEYFRAME_UNITS, metadata={

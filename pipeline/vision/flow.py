@@ -123,6 +123,60 @@ def _predictor(model: CameraModel, R_c0c1: np.ndarray) -> Callable[[np.ndarray],
     return predict
 
 
+def _gyro_prediction(model: CameraModel, gyro: GyroAttitude | None, prev_t: int | None, t_cam: int,
+                     shift_ns: int) -> tuple[np.ndarray | None, Callable | None]:
+    """The gyro's rotation of the camera between two frames (R_c0c1) and the tracker's prediction from
+    it; (None, None) without a gyro covering both instants."""
+    if prev_t is None or gyro is None:
+        return None, None
+    t0, t1 = prev_t + shift_ns, t_cam + shift_ns
+    if not gyro.covers(np.array([t0, t1])).all():
+        return None, None
+    prior_c = model.R_body_cam.T @ gyro.relative_matrix(t0, t1) @ model.R_body_cam
+    return prior_c, _predictor(model, prior_c)
+
+
+def _observe_brightness(obs: list[np.ndarray], i: int, step, img: np.ndarray) -> bool:
+    """Appends the tracks' brightness in frame ``i`` (frame, track, x, y, brightness) to ``obs``, each
+    smoothed over a few pixels (its window's texture averaged out); whether the image moved."""
+    blurred = cv2.GaussianBlur(img, (0, 0), 2.0)
+    xy = step.cur.astype(np.float32)
+    bright = cv2.remap(blurred, xy[:, 0].reshape(1, -1), xy[:, 1].reshape(1, -1), cv2.INTER_LINEAR)
+    obs.append(np.column_stack([np.full(step.ids.size, i), step.ids, step.cur, bright.reshape(-1, 1)]))
+    return bool(np.median(np.abs(step.cur - step.prev).sum(axis=1)) > 0.5)
+
+
+def _vignetting_of(obs: list[np.ndarray], model: CameraModel) -> np.ndarray:
+    o = np.vstack(obs)
+    return vignetting_from_tracks(o[:, 0].astype(np.int64), o[:, 1].astype(np.int64), o[:, 2], o[:, 3], o[:, 4],
+                                  model.K)
+
+
+def measure_vignetting(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, gyro: GyroAttitude | None,
+                       cfg: FlowConfig) -> np.ndarray | None:
+    """The flight's vignetting (log V = a x^2 + b y^2 + c r^4, pipeline.vision.vignetting) from the
+    tracks' brightness over its first ``cfg.vignetting_frames`` moving frames: tracking only, no fits
+    (a first pass, so that every span of the flight is flattened from its first frame; estimated in
+    each span, the first 300 moving frames of every span were not). None: too few moving frames."""
+    if cfg.vignetting_frames <= 0:
+        return None
+    tracker = KltTracker(cfg.tracker)
+    shift_ns = int(round((model.timeshift_s if cfg.time_offset in ("auto", "camchain") else float(cfg.time_offset)) * 1e9))
+    obs: list[np.ndarray] = []
+    moving, prev_t, prev_mean = 0, None, 0.0
+    for i, (t_cam, img) in enumerate(frames):
+        _, predict = _gyro_prediction(model, gyro, prev_t, t_cam, shift_ns)
+        cur_mean = cv2.mean(img)[0]
+        img_m = gain_matched(prev_mean, img, cur_mean) if prev_t is not None else img
+        step = tracker.step(img_m, predict)
+        if step is not None and step.ids.size:
+            moving += _observe_brightness(obs, i, step, img_m)
+            if moving >= cfg.vignetting_frames:
+                return _vignetting_of(obs, model)
+        prev_t, prev_mean = t_cam, cur_mean
+    return None
+
+
 def gain_matched(prev_mean: float, cur: np.ndarray, cur_mean: float) -> np.ndarray:
     """``cur`` (mean brightness ``cur_mean``) scaled to the previous frame's mean brightness:
     Lucas-Kanade assumes constant brightness and an auto-exposure step would bias it. The means
@@ -135,27 +189,29 @@ def gain_matched(prev_mean: float, cur: np.ndarray, cur_mean: float) -> np.ndarr
 
 def compute_flow(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, gyro: GyroAttitude | None,
                  config: FlowConfig | None = None, progress: Callable[[int], None] | None = None,
-                 tilt: TiltPrior | None = None, still: np.ndarray | None = None) -> FlowResult:
+                 tilt: TiltPrior | None = None, still: np.ndarray | None = None,
+                 vignetting: np.ndarray | None = None) -> FlowResult:
     """Rotation measurements between consecutive frames ``(t_cam_ns, grey image)``.
 
     ``tilt`` (optional) supplies the ground's normal in the camera frame as a prior for the planar fit.
     """
     cfg = config or FlowConfig()
-    return finish_flow(measure_pairs(frames, model, gyro, cfg, progress, tilt, still), model, gyro, cfg)
+    return finish_flow(measure_pairs(frames, model, gyro, cfg, progress, tilt, still, vignetting), model, gyro, cfg)
 
 
 def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, gyro: GyroAttitude | None,
                   cfg: FlowConfig, progress: Callable[[int], None] | None = None,
-                  tilt: TiltPrior | None = None, still: np.ndarray | None = None) -> list[tuple[int, int, object]]:
+                  tilt: TiltPrior | None = None, still: np.ndarray | None = None,
+                  vignetting: np.ndarray | None = None) -> list[tuple[int, int, object]]:
     """The per-frame work (tracking and one rotation fit per consecutive pair): ``(t0_cam, t1_cam, fit)``.
 
     Independent spans of a frame sequence can be measured in parallel and their lists concatenated
     (the tracks restart at each span's first frame); :func:`finish_flow` then needs them all.
     ``still``: motionless intervals on the IMU clock (m, 2) [ns]; a pair inside one is fitted as a
-    pure rotation."""
+    pure rotation. ``vignetting``: the flight's coefficients (:func:`measure_vignetting`), the frames
+    flattened from the first; None: measured here over the span's first moving frames."""
     tracker = KltTracker(cfg.tracker)
     shift0 = model.timeshift_s if cfg.time_offset in ("auto", "camchain") else float(cfg.time_offset)
-    R_bc = model.R_body_cam
     rows = []
     shift_ns = int(round(shift0 * 1e9))
     kcfg = cfg.keyframe
@@ -163,39 +219,28 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
     prev_t = None
     prev_img = None
     prev_mean = 0.0
-    observing = cfg.vignetting_frames > 0
+    observing = cfg.vignetting_frames > 0 and vignetting is None
     obs: list[np.ndarray] = []
     moving_frames = 0
     flat = None  # the flat field, once the vignetting is measured
-    vignetting = np.zeros(3)
+    given = vignetting
+    vignetting = np.zeros(3) if given is None else np.asarray(given, dtype=float)
     u_prev = None
     essential_wait = 0  # frames before the essential-matrix fallback may be tried again
     down_w, down_t = None, None  # the latest measured ground normal, in the tilt prior's world frame
     for i, (t_cam, img) in enumerate(frames):
-        predict = None
-        prior_c = None
-        if prev_t is not None and gyro is not None:
-            t0 = prev_t + shift_ns
-            t1 = t_cam + shift_ns
-            if gyro.covers(np.array([t0, t1])).all():
-                prior_c = R_bc.T @ gyro.relative_matrix(t0, t1) @ R_bc
-                predict = _predictor(model, prior_c)
+        prior_c, predict = _gyro_prediction(model, gyro, prev_t, t_cam, shift_ns)
+        if given is not None and i == 0:
+            flat = flat_field(img.shape[:2], model.K, vignetting)
         if flat is not None:
             img = cv2.multiply(img, flat, dtype=cv2.CV_8U)
         cur_mean = cv2.mean(img)[0]
         img_m = gain_matched(prev_mean, img, cur_mean) if prev_img is not None else img
         step = tracker.step(img_m, predict)
         if observing and step is not None and step.ids.size:
-            # A track's brightness, smoothed over a few pixels (its window's texture averaged out).
-            blurred = cv2.GaussianBlur(img_m, (0, 0), 2.0)
-            xy = step.cur.astype(np.float32)
-            bright = cv2.remap(blurred, xy[:, 0].reshape(1, -1), xy[:, 1].reshape(1, -1), cv2.INTER_LINEAR)
-            obs.append(np.column_stack([np.full(step.ids.size, i), step.ids, step.cur, bright.reshape(-1, 1)]))
-            moving_frames += bool(np.median(np.abs(step.cur - step.prev).sum(axis=1)) > 0.5)
+            moving_frames += _observe_brightness(obs, i, step, img_m)
             if moving_frames >= cfg.vignetting_frames:
-                o = np.vstack(obs)
-                vignetting = vignetting_from_tracks(o[:, 0].astype(np.int64), o[:, 1].astype(np.int64), o[:, 2], o[:, 3],
-                                                    o[:, 4], model.K)
+                vignetting = _vignetting_of(obs, model)
                 flat = flat_field(img.shape[:2], model.K, vignetting)
                 observing, obs = False, []
                 if flat is not None:

@@ -8,11 +8,16 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
+import pyarrow.parquet as pq
 import pytest
+import yaml
 
 from pipeline.formats.ingest import ingest
 from pipeline.sim.simulate import SimConfig, simulate
 from pipeline.sim.trajectory import SurveyPlan
+from pipeline.vision.flow import CameraModel
+from pipeline.vision.vignetting import _terms
 from stages.flow import run_flow
 from stages.fuse import run_fuse
 
@@ -39,11 +44,11 @@ def flown(request, tmp_path_factory):
     ingest(root / "f.mcap", root / "f")
     flow = run_flow(root / "f")
     (root / "noise.yaml").write_text(NOISE_YAML)
-    return request.param, flow, run_fuse(root / "f", root / "noise.yaml")
+    return request.param, flow, run_fuse(root / "f", root / "noise.yaml"), root / "f"
 
 
 def test_fused_beats_the_gyro_and_the_peers_on_every_dynamics(flown):
-    kind, flow, r = flown
+    kind, flow, r, _ = flown
     est = r["estimators"]
     total = {k: v["rmse_deg"]["total"] for k, v in est.items()}
     tilt = {k: v["rmse_deg"]["tilt"] for k, v in est.items()}
@@ -61,8 +66,19 @@ def test_fused_beats_the_gyro_and_the_peers_on_every_dynamics(flown):
 
 
 def test_the_camera_gives_tilt_updates_and_metrics_count_them(flown):
-    kind, flow, r = flown
+    kind, flow, r, _ = flown
     counts = r["filters"]["fused"]["tilt_updates"]
     assert set(counts) == {"camera", "accelerometer", "camera_rejected"}
     assert flow["ground_normals_ok"] > 0 and counts["camera"] > 0
     assert counts["camera_rejected"] <= 0.1 * max(counts["camera"], 1)
+
+
+def test_the_vignetting_is_measured_once_for_the_flight_and_every_pair_is_flat(flown):
+    """130 s at 10 fps is two spans: both flattened from their first frame with the first pass's
+    coefficients (the simulator's lens falls to 0.75 at the corner)."""
+    _, flow, _, flight = flown
+    (coeffs,) = flow["vignetting_log_coeffs"]
+    model = CameraModel.from_camchain(yaml.safe_load((flight / "camera.yaml").read_text())["cam0"])
+    corner = float(np.exp(_terms(np.array([0.0]), np.array([0.0]), model.K) @ np.array(coeffs))[0])
+    assert 0.65 < corner < 0.9, corner
+    assert pq.read_table(flight / "flow.parquet", columns=["flattened"]).column(0).to_numpy().all()
