@@ -50,8 +50,6 @@ import numpy as np
 
 from pipeline.constants import GRAVITY
 from pipeline.estimation.eskf import FilterOutput, GyroNoise, _exp_jr_into, _inv3, _log, _mm3, _mTm3, _mv3
-from pipeline.so3 import rotvec_to_matrix as _exp
-from pipeline.so3 import skew as _skew
 
 
 @dataclass(frozen=True)

@@ -40,8 +40,6 @@ import numba
 import numpy as np
 
 from pipeline.constants import GRAVITY
-from pipeline.so3 import rotvec_to_matrix as _exp
-from pipeline.so3 import skew as _skew
 
 CHI2_3_999 = 16.266  # 99.9 % quantile of chi-square with 3 dof
 CHI2_2_999 = 13.816  # with 2 dof (the gravity direction: a unit vector)
@@ -173,16 +171,6 @@ def _log_into(R, out):
     out[0] = (R[2, 1] - R[1, 2]) * s
     out[1] = (R[0, 2] - R[2, 0]) * s
     out[2] = (R[1, 0] - R[0, 1]) * s
-
-
-@numba.njit(cache=True)
-def _jr(v):
-    """Right Jacobian of SO(3) (maps a body-rate perturbation to the rotation increment)."""
-    th = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-    K = _skew(v)
-    if th < 1e-6:
-        return np.eye(3) - 0.5 * K
-    return np.eye(3) - ((1.0 - np.cos(th)) / (th * th)) * K + ((th - np.sin(th)) / (th**3)) * (K @ K)
 
 
 @numba.njit(cache=True)
