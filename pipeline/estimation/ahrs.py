@@ -49,7 +49,7 @@ import numba
 import numpy as np
 
 from pipeline.constants import GRAVITY
-from pipeline.estimation.eskf import FilterOutput, GyroNoise, _exp_jr_into, _inv3, _log, _mm3, _mTm3, _mv3
+from pipeline.estimation.eskf import FilterOutput, GyroNoise, _exp_jr_into, _inv3, _log, _mm3, _mTm3, _mv3, _rotate_by
 
 
 @dataclass(frozen=True)
@@ -294,10 +294,7 @@ def _update(R, v, b, ba, P, y, o, rm, consider, no_heading, K, X):
     dx = np.empty(NX)
     for r in range(NX):
         dx[r] = K[r, 0] * y[0] + K[r, 1] * y[1] + K[r, 2] * y[2]
-    dR = np.empty((3, 3))
-    Jr = np.empty((3, 3))
-    _exp_jr_into(dx[0:3], dR, Jr)
-    _mm3(R.copy(), dR, R)
+    _rotate_by(R, dx[0:3])
     for i in range(3):
         v[i] += dx[3 + i]
         b[i] += dx[6 + i]

@@ -34,7 +34,7 @@ The loop is inherent (each step depends on the last) and runs in numba.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numba
 import numpy as np
@@ -152,13 +152,10 @@ class FilterConfig:
 
 @numba.njit(cache=True)
 def _log(R):
-    c = (R[0, 0] + R[1, 1] + R[2, 2] - 1.0) * 0.5
-    c = min(1.0, max(-1.0, c))
-    th = np.arccos(c)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if th < 1e-7:
-        return 0.5 * w
-    return w * (th / (2.0 * np.sin(th)))
+    """The rotation vector of R (a new array; :func:`_log_into` writes into one)."""
+    out = np.empty(3)
+    _log_into(R, out)
+    return out
 
 
 @numba.njit(cache=True)
@@ -400,6 +397,32 @@ def _quad3(y, Si):
 
 
 @numba.njit(cache=True)
+def _rotate_by(R, dtheta):
+    """R <- R exp([dtheta]x), in place (an error-state correction folded into the attitude)."""
+    dR = np.empty((3, 3))
+    Jr = np.empty((3, 3))
+    _exp_jr_into(dtheta, dR, Jr)
+    _mm3(R.copy(), dR, R)
+
+
+@numba.njit(cache=True)
+def _vertical_measurement(R, R_meas, d, H):
+    """A measured direction of world up ``d`` (body frame, when the attitude was ``R_meas``) carried
+    into the current body frame, fb = R^T R_meas d, its prediction h = R^T e_z, and H's attitude
+    block [h]x (the rest of H zeroed); returns (R^T R_meas, fb, h). Gravity's and the camera's."""
+    Rrel = np.empty((3, 3))
+    _mTm3(R, R_meas, Rrel)
+    fb = np.empty(3)
+    _mv3(Rrel, d, fb)
+    h = np.empty(3)
+    for i in range(3):
+        h[i] = R[2, i]
+    H[:, :] = 0.0
+    H[0, 1], H[0, 2], H[1, 0], H[1, 2], H[2, 0], H[2, 1] = -h[2], h[1], h[2], -h[0], -h[1], h[0]
+    return Rrel, fb, h
+
+
+@numba.njit(cache=True)
 def _apply(R, b, P, y, C, Sy, gate):
     """Kalman update given the innovation y, its covariance Sy and the state-innovation covariance C (9, 3):
     K = C Sy^-1, P <- P - K C^T (R, b, P in place, P kept symmetric); ``b`` holds both biases (gyro, accel);
@@ -417,10 +440,7 @@ def _apply(R, b, P, y, C, Sy, gate):
         for c in range(3):
             K[r, c] = C[r, 0] * Si[0, c] + C[r, 1] * Si[1, c] + C[r, 2] * Si[2, c]
         dx[r] = K[r, 0] * y[0] + K[r, 1] * y[1] + K[r, 2] * y[2]
-    dR = np.empty((3, 3))
-    Jr = np.empty((3, 3))
-    _exp_jr_into(dx[0:3], dR, Jr)
-    _mm3(R.copy(), dR, R)
+    _rotate_by(R, dx[0:3])
     for i in range(nx - 3):
         b[i] += dx[3 + i]
     for r in range(nx):
@@ -488,15 +508,7 @@ def _apply_camera_tilt(R, b, P, up, cov, R_meas, H, floor2, gate):
     """World up measured in the body frame by the camera (the ground's normal) when the attitude was
     ``R_meas``: rotated into the current body frame, H = [[up_b]x, 0], noise its covariance (rank 2,
     the radial direction carries no information) plus ``floor2`` I."""
-    Rrel = np.empty((3, 3))
-    _mTm3(R, R_meas, Rrel)
-    fb = np.empty(3)
-    _mv3(Rrel, up, fb)
-    h = np.empty(3)
-    for i in range(3):
-        h[i] = R[2, i]  # R^T e_z
-    H[:, :] = 0.0
-    H[0, 1], H[0, 2], H[1, 0], H[1, 2], H[2, 0], H[2, 1] = -h[2], h[1], h[2], -h[0], -h[1], h[0]
+    Rrel, fb, h = _vertical_measurement(R, R_meas, up, H)
     T = np.empty((3, 3))
     Rm = np.empty((3, 3))
     _mm3(Rrel, cov, T)
@@ -524,18 +536,10 @@ def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, a
     used = False
     if pend_acc:
         # The specific force's direction, its accelerometer bias removed, in the current body frame.
-        Rrel = np.empty((3, 3))
-        _mTm3(R, R_pend, Rrel)
         fa = pend_f - b[3:6]
         fa_n = np.sqrt(fa[0] * fa[0] + fa[1] * fa[1] + fa[2] * fa[2])
         u = fa / fa_n
-        fb = np.empty(3)
-        _mv3(Rrel, u, fb)
-        h = np.empty(3)
-        for i in range(3):
-            h[i] = R[2, i]  # R^T e_z
-        H[:, :] = 0.0
-        H[0, 1], H[0, 2], H[1, 0], H[1, 2], H[2, 0], H[2, 1] = -h[2], h[1], h[2], -h[0], -h[1], h[0]
+        Rrel, fb, h = _vertical_measurement(R, R_pend, u, H)
         # A bias error dba left in f moves its direction by (I - u u^T) dba / |f| (in the body frame of
         # the measurement, rotated to now).
         for r in range(3):
@@ -893,10 +897,6 @@ class FilterOutput:
         """The per-sample covariances (n, s, s) of the state block ``block`` (default: all six)."""
         P = self.P[:, block, block]
         return P if self.P_at is None else P[self.P_at]
-
-    def per_sample(self) -> "FilterOutput":
-        """The same output with one covariance per sample."""
-        return self if self.P_at is None else replace(self, P=self.P[self.P_at], P_at=None)
 
 
 def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.ndarray, b0: np.ndarray,
