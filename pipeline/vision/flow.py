@@ -38,8 +38,10 @@ class CameraModel:
 @dataclass
 class FlowConfig:
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
-    # The vignetting is measured from the tracks' brightness over the first frames of each span in
-    # which the image moves (pipeline.vision.vignetting), then the frames are flattened; 0: never.
+    # The vignetting is measured from the tracks' brightness over this many frames in which the image
+    # moves (pipeline.vision.vignetting): the flight's first, in the flow stage's first pass
+    # (measure_vignetting), or each span's when measure_pairs is given none; then the frames are
+    # flattened. 0: never.
     vignetting_frames: int = 300
     min_inliers: int = 25
     min_inlier_ratio: float = 0.5
@@ -106,7 +108,8 @@ class FlowResult:
     # up, up_cov, up_ok, up_reason: world up in the body frame at t1 from the ground's normal).
     keyframes: dict | None = None
     # The vignetting measured and flattened (pipeline.vision.vignetting): per pair whether its frames
-    # were flat, and each span's coefficients (a, b, c) of log V = a x^2 + b y^2 + c r^4.
+    # were flat, and the distinct coefficients (a, b, c) of log V = a x^2 + b y^2 + c r^4 (one set for
+    # the flight from the flow stage; one per span when each span measured its own).
     flattened: np.ndarray | None = None
     vignetting: list | None = None
 
@@ -152,6 +155,20 @@ def _vignetting_of(obs: list[np.ndarray], model: CameraModel) -> np.ndarray:
                                   model.K)
 
 
+def _measuring_shift_s(model: CameraModel, cfg: FlowConfig) -> float:
+    """The camera-IMU offset the pairs are measured with (the gyro prior's): camera.yaml's unless a
+    value is given; the estimate from the data only comes after (finish_flow)."""
+    return model.timeshift_s if cfg.time_offset in ("auto", "camchain") else float(cfg.time_offset)
+
+
+def _tracked(tracker: KltTracker, img: np.ndarray, prev_mean: float | None, predict):
+    """One tracker step on ``img`` gain-matched to the previous frame's mean brightness (None: the
+    first frame); (step, the matched image, img's mean)."""
+    cur_mean = cv2.mean(img)[0]
+    img_m = gain_matched(prev_mean, img, cur_mean) if prev_mean is not None else img
+    return tracker.step(img_m, predict), img_m, cur_mean
+
+
 def measure_vignetting(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, gyro: GyroAttitude | None,
                        cfg: FlowConfig) -> np.ndarray | None:
     """The flight's vignetting (log V = a x^2 + b y^2 + c r^4, pipeline.vision.vignetting) from the
@@ -161,14 +178,12 @@ def measure_vignetting(frames: Iterable[tuple[int, np.ndarray]], model: CameraMo
     if cfg.vignetting_frames <= 0:
         return None
     tracker = KltTracker(cfg.tracker)
-    shift_ns = int(round((model.timeshift_s if cfg.time_offset in ("auto", "camchain") else float(cfg.time_offset)) * 1e9))
+    shift_ns = int(round(_measuring_shift_s(model, cfg) * 1e9))
     obs: list[np.ndarray] = []
     moving, prev_t, prev_mean = 0, None, 0.0
     for i, (t_cam, img) in enumerate(frames):
         _, predict = _gyro_prediction(model, gyro, prev_t, t_cam, shift_ns)
-        cur_mean = cv2.mean(img)[0]
-        img_m = gain_matched(prev_mean, img, cur_mean) if prev_t is not None else img
-        step = tracker.step(img_m, predict)
+        step, img_m, cur_mean = _tracked(tracker, img, prev_mean if prev_t is not None else None, predict)
         if step is not None and step.ids.size:
             moving += _observe_brightness(obs, i, step, img_m)
             if moving >= cfg.vignetting_frames:
@@ -211,9 +226,8 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
     pure rotation. ``vignetting``: the flight's coefficients (:func:`measure_vignetting`), the frames
     flattened from the first; None: measured here over the span's first moving frames."""
     tracker = KltTracker(cfg.tracker)
-    shift0 = model.timeshift_s if cfg.time_offset in ("auto", "camchain") else float(cfg.time_offset)
     rows = []
-    shift_ns = int(round(shift0 * 1e9))
+    shift_ns = int(round(_measuring_shift_s(model, cfg) * 1e9))
     kcfg = cfg.keyframe
     keys: list[tuple] = []  # open keyframes, staggered: (frame index, t_cam, track ids, pixels)
     prev_t = None
@@ -234,9 +248,7 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
             flat = flat_field(img.shape[:2], model.K, vignetting)
         if flat is not None:
             img = cv2.multiply(img, flat, dtype=cv2.CV_8U)
-        cur_mean = cv2.mean(img)[0]
-        img_m = gain_matched(prev_mean, img, cur_mean) if prev_img is not None else img
-        step = tracker.step(img_m, predict)
+        step, img_m, cur_mean = _tracked(tracker, img, prev_mean if prev_img is not None else None, predict)
         if observing and step is not None and step.ids.size:
             moving_frames += _observe_brightness(obs, i, step, img_m)
             if moving_frames >= cfg.vignetting_frames:
@@ -321,7 +333,7 @@ def finish_flow(rows: list[tuple[int, int, object]], model: CameraModel, gyro: G
                 cfg: FlowConfig) -> FlowResult:
     """Body-frame rotations, covariances, quality flags, the camera-IMU time offset and the gyro gate
     over every measured pair."""
-    shift0 = model.timeshift_s if cfg.time_offset in ("auto", "camchain") else float(cfg.time_offset)
+    shift0 = _measuring_shift_s(model, cfg)
     R_bc = model.R_body_cam
     n = len(rows)
     t0c = np.array([r[0] for r in rows], dtype=np.int64)
