@@ -117,6 +117,10 @@ class FilterConfig:
     # (As rate-proportional process noise instead, the flow kept the heading through a yaw spin but
     # gravity then pulled the tilt more: fused tilt 0.36 -> 0.65 deg on the simulated kinds.)
     flow_scale_error: float = 0.005
+    # Per body axis, the gyro's scale error left after the flow's own estimate of it
+    # (fuse.gyro_scale_from_flow: ~0.05 % about a downward camera's optical axis, where the flow's
+    # rotation does not depend on the focal length); None: flow_scale_error on every axis.
+    gyro_scale_sigma: tuple[float, float, float] | None = None
     # Floor on each flow pair's sigma: the pairs now reach 0.003-0.004 deg median error over textured
     # ground (0.005 held them back: nine simulated flights' fused RMSE summed 5.31 deg against 5.18
     # at 0.0025 and 5.17 with no floor).
@@ -719,11 +723,10 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
                     _exp_jr_into(flow_r[j], FM, FU)
                     _mTm3(FR, FM, FD)
                     _log_into(FD, fy)
-                    rot = np.sqrt(flow_r[j, 0] ** 2 + flow_r[j, 1] ** 2 + flow_r[j, 2] ** 2)
                     for r in range(3):
                         for c in range(3):
                             FRm[r, c] = flow_cov[j, r, c]
-                        FRm[r, r] += flow_floor**2 + (flow_scale_error * rot) ** 2
+                        FRm[r, r] += flow_floor**2 + (flow_scale_error[r] * flow_r[j, r]) ** 2
                     # T = J Pbb0; JPJ = T J^T; C = [R01^T P0b J^T + JPJ + Sig ; T^T] (Pbb0 symmetric).
                     _mm3(J, Pbb0, FT)
                     _mm3T(FT, J, FJPJ)
@@ -865,7 +868,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
     return (Rs, bs, Ps[:n_ep + 1], P_at, bas, n_flow_used, n_flow_rejected, counts[1], counts[0],
             adapt_acc[1] / adapt_acc[2] if adapt_acc[2] > 0 else 1.0,
             adapt_flow[1] / adapt_flow[2] if adapt_flow[2] > 0 else 1.0, adapt_acc[3], adapt_flow[3],
-            counts[2], counts[3], updates)
+            counts[2], counts[3], updates, P.copy())
 
 
 @dataclass
@@ -888,6 +891,8 @@ class FilterOutput:
     # When given, P holds one covariance per epoch and sample k's is P[P_at[k]] (the covariance changes
     # only where it is propagated or updated); None: P is per sample.
     P_at: np.ndarray | None = None
+    # The whole state's (9, 9) covariance at the end (attitude, gyro bias, accelerometer bias).
+    P_last: np.ndarray | None = None
 
     def covariance(self, k: int) -> np.ndarray:
         """The (6, 6) covariance of sample k."""
@@ -901,9 +906,12 @@ class FilterOutput:
 
 def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.ndarray, b0: np.ndarray,
                P0: np.ndarray, noise: GyroNoise, config: FilterConfig, flow: dict | None = None,
-               still: np.ndarray | None = None) -> FilterOutput:
+               still: np.ndarray | None = None, accel_bias0: np.ndarray | None = None,
+               accel_bias_cov0: np.ndarray | None = None) -> FilterOutput:
     """Run the ESKF over the record. ``flow``: t0_ns, t1_ns, rotvec (n,3), cov (n,3,3), ok (n,) on the IMU clock;
-    ``still``: per-sample motionless mask (zero-rate updates where a whole accelerometer window is still)."""
+    ``still``: per-sample motionless mask (zero-rate updates where a whole accelerometer window is still);
+    ``accel_bias0``, ``accel_bias_cov0``: the accelerometer bias's prior [m/s^2, body] (default zero and
+    FilterConfig.accel_bias_sd)."""
     if still is None or not config.use_zero_rate:
         still = np.zeros(t_ns.size, bool)
     if flow is None or not config.use_flow:
@@ -916,14 +924,18 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
     # The angle noise of each step (the one ending at sample k): N at rest, N in motion elsewhere.
     q_step = np.full(t_ns.size, float(noise.white**2))
     q_step[~np.asarray(still, bool)] = float(noise.white_moving**2)
+    # The gyro's scale error predicts each pair's rotation wrong in proportion to it, axis by axis.
+    scale_sigma = np.ascontiguousarray(np.full(3, float(config.flow_scale_error)) if config.gyro_scale_sigma is None
+                                       else np.asarray(config.gyro_scale_sigma, dtype=np.float64))
     # The accelerometer bias joins the state with its prior (uncorrelated with the rest), or is held
-    # at zero (prior and walk zero) when not estimated.
+    # at its prior value (covariance and walk zero) when not estimated.
     P9 = np.zeros((9, 9))
     P9[0:6, 0:6] = P0
     est_ba = bool(config.estimate_accel_bias and config.use_accel)
-    P9[6:9, 6:9] = np.eye(3) * (config.accel_bias_sd**2 if est_ba else 0.0)
-    b9 = np.concatenate([np.asarray(b0, dtype=np.float64), np.zeros(3)])
-    Rs, bs, Ps, P_at, bas, fu, fr, au, zu, sa, sf, ma, mf, cu, cr, upd = _run(
+    if est_ba:
+        P9[6:9, 6:9] = np.eye(3) * config.accel_bias_sd**2 if accel_bias_cov0 is None else accel_bias_cov0
+    b9 = np.concatenate([np.asarray(b0, dtype=np.float64), np.zeros(3) if accel_bias0 is None else accel_bias0])
+    Rs, bs, Ps, P_at, bas, fu, fr, au, zu, sa, sf, ma, mf, cu, cr, upd, P_last = _run(
         np.ascontiguousarray(t_ns, dtype=np.int64), np.ascontiguousarray(gyro, dtype=np.float64),
         np.ascontiguousarray(accel, dtype=np.float64), np.ascontiguousarray(R0, dtype=np.float64),
         b9, P9, q_step, float(noise.bias_psd), float(config.accel_bias_walk**2 if est_ba else 0.0),
@@ -933,7 +945,7 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         bool(config.use_accel), bool(config.use_flow and len(order) > 0), float(config.accel_noise_rad),
         float(config.accel_gate_g), float(config.accel_gate_rate), float(config.flow_gate),
         max(int(round(config.accel_window_s / max(np.median(np.diff(t_ns)) * 1e-9, 1e-6))), 1),
-        float(config.flow_scale_error), float(config.flow_floor_rad), int(config.recover_after),
+        scale_sigma, float(config.flow_floor_rad), int(config.recover_after),
         float(config.recover_bias_rad_s), np.ascontiguousarray(still, dtype=np.int64), float(noise.white**2),
         float(config.accel_tilt_floor_rad**2) if config.use_accel else 0.0, bool(config.adaptive_noise),
         float(config.adapt_weight_accel), float(config.adapt_weight_flow), float(config.accel_gate),
@@ -943,7 +955,7 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         float(config.camera_tilt_gate), int(config.camera_supersedes_gravity_s * 1e9),
         bool(config.gate_tilt_rate_only))
     return FilterOutput(Rs, bs, Ps, int(fu), int(fr), int(au), int(zu), float(sa), float(sf), float(ma), float(mf),
-                        int(cu), int(cr), upd, bas, P_at)
+                        int(cu), int(cr), upd, bas, P_at, P_last)
 
 
 def camera_tilt_events(flow: dict | None) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:

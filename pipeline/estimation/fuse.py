@@ -89,8 +89,9 @@ def warmup_bias_psd(init: Initial, noise: GyroNoise) -> tuple[float, str | None]
 
 
 def initialise(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, truth_q0: np.ndarray | None,
-               segs=None) -> Initial:
-    """Bias, roll and pitch from the motionless start; heading from the first truth sample if any."""
+               segs=None, accel_bias: np.ndarray | None = None) -> Initial:
+    """Bias, roll and pitch from the motionless start; heading from the first truth sample if any.
+    ``accel_bias`` [m/s^2, body] is taken from the still start's specific force before levelling."""
     segs = static_segments(t_ns, gyro, accel, min_duration_s=2.0) if segs is None else segs
     notes = []
     if segs and segs[0].start == 0:
@@ -111,6 +112,8 @@ def initialise(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, truth_q0: 
         # 2 rad/s points anywhere: 58 deg of initial tilt error on a re-mounted BROAD trial).
         R_0k = quat_to_matrix(integrate_gyro(np.array([1.0, 0.0, 0.0, 0.0]), t_ns[sl], gyro[sl]))
         f = np.einsum("nij,nj->i", R_0k, accel[sl]) / R_0k.shape[0]
+    if accel_bias is not None:
+        f = f - accel_bias
     up_b = f / np.linalg.norm(f)
     tilt, _ = Rotation.align_vectors([[0.0, 0.0, 1.0]], [up_b])  # body up -> world up, yaw arbitrary
     R_tilt = tilt.as_matrix()
@@ -222,15 +225,17 @@ def ahrs_attitude(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, noise: 
 class GyroScale:
     """Gyro scale-factor errors per axis from the flow (gyro = (1 + scale) * true rate)."""
 
-    scale: np.ndarray  # (3,)
-    sigma: np.ndarray  # (3,) 1-sigma
+    scale: np.ndarray  # (3,) the correction applied (the fit combined with the prior; 0 where not applied)
+    sigma: np.ndarray  # (3,) the fit's 1-sigma
     pairs: int  # flow pairs with rotation enough to inform it
-    applied: np.ndarray  # (3,) bool: significant and plausible, so corrected
+    applied: np.ndarray  # (3,) bool: well determined and plausible, so corrected
+    residual: np.ndarray  # (3,) 1-sigma of the scale error left after the correction
 
 
 SCALE_MIN_ROTATION_RAD = np.radians(1.0)  # pairs turning less say more about the bias than the scale
 SCALE_MAX = 0.03  # a consumer MEMS gyro's scale error is ~0.5 %; beyond 3 % the fit is not believed
 SCALE_MAX_SIGMA = 1e-3
+SCALE_PRIOR_SIGMA = 0.005  # a consumer MEMS gyro's scale-factor spread (FilterConfig.flow_scale_error)
 
 
 def gyro_scale_from_flow(t_ns: np.ndarray, gyro: np.ndarray, bias: np.ndarray, flow: dict | None) -> GyroScale | None:
@@ -244,8 +249,13 @@ def gyro_scale_from_flow(t_ns: np.ndarray, gyro: np.ndarray, bias: np.ndarray, f
         r_gyro_j = (I + diag(s)) r_flow_j + b_err dt_j + noise,   r_gyro = integral of (w - b0),
 
     is linear in (s, b_err) and solved by weighted least squares (weights from the flow's
-    covariance), per axis. A scale is applied only where it is significant (> 3 sigma), sigma is
-    below SCALE_MAX_SIGMA and |s| below SCALE_MAX; the rest stays 0."""
+    covariance), per axis. Where sigma is below SCALE_MAX_SIGMA and |s| below SCALE_MAX the fit is
+    combined with the prior spread SCALE_PRIOR_SIGMA (s p^2 / (p^2 + sigma^2)) and applied, whether
+    or not it is significant: a fit to 0.05 % is a better guess than zero (a 3-sigma test left the
+    yaw scale of -0.09 % uncorrected on three simulated flights, 0.3 deg of heading per full turn).
+    ``residual`` is what remains, the posterior sigma there and the prior elsewhere, for the
+    filter's flow weighting (FilterConfig.gyro_scale_sigma). The rotation about a downward camera's
+    optical axis does not depend on its focal length, so it is the yaw scale this finds."""
     if flow is None or len(flow["t0_ns"]) == 0:
         return None
     ok = np.asarray(flow["ok"], bool)
@@ -254,7 +264,8 @@ def gyro_scale_from_flow(t_ns: np.ndarray, gyro: np.ndarray, bias: np.ndarray, f
     inside = (t0 >= t_ns[0]) & (t1 <= t_ns[-1])
     fast = inside & (np.linalg.norm(r_flow, axis=1) > SCALE_MIN_ROTATION_RAD)
     if fast.sum() < 20:
-        return GyroScale(np.zeros(3), np.full(3, np.inf), int(fast.sum()), np.zeros(3, bool))
+        return GyroScale(np.zeros(3), np.full(3, np.inf), int(fast.sum()), np.zeros(3, bool),
+                         np.full(3, SCALE_PRIOR_SIGMA))
     # The gyro's rotation over each pair: the integral of (w - b0), trapezoid on a cumulative sum
     # (over 50 ms the rotation's axis barely moves, so the rotation vector is this integral).
     w = gyro - bias
@@ -282,8 +293,43 @@ def gyro_scale_from_flow(t_ns: np.ndarray, gyro: np.ndarray, bias: np.ndarray, f
         res = y - A @ x
         s2 = max(float(np.sum(wgt * res**2)) / max(len(y) - 2, 1), 1.0)  # never more confident than the flow
         scale[i], sigma[i] = x[0], float(np.sqrt(np.linalg.inv(ATA)[0, 0] * s2))
-    applied = (np.abs(scale) > 3.0 * sigma) & (sigma < SCALE_MAX_SIGMA) & (np.abs(scale) < SCALE_MAX)
-    return GyroScale(scale, sigma, int(fast.sum()), applied)
+    applied = (sigma < SCALE_MAX_SIGMA) & (np.abs(scale) < SCALE_MAX)
+    p2, s2 = SCALE_PRIOR_SIGMA**2, np.where(applied, sigma, 1.0) ** 2
+    posterior = np.where(applied, scale * p2 / (p2 + s2), 0.0)
+    residual = np.where(applied, np.sqrt(p2 * s2 / (p2 + s2)), SCALE_PRIOR_SIGMA)
+    return GyroScale(posterior, sigma, int(fast.sum()), applied, residual)
+
+
+ACCEL_BIAS_PREFIXES_S = (60.0, 120.0, 240.0)  # the flight's starts a first pass tries, in turn
+ACCEL_BIAS_KNOWN = 0.5  # of the prior sigma (FilterConfig.accel_bias_sd): the bias counts as found
+
+
+def accel_bias_from_flight(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, su: FilterSetup,
+                           config: FilterConfig, flow: dict | None) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """The accelerometer bias (3,) [m/s^2, body], its covariance (3, 3) and the span of flight that
+    found it [s]: the filter run over the flight's first 60 s, then 120 s, then 240 s, until the bias
+    across the still start's vertical is known to ACCEL_BIAS_KNOWN of its prior; None if it never is
+    or there is no still start.
+
+    A still start cannot tell the accelerometer's bias from tilt: the specific force is R^T g + b_a
+    either way, so roll and pitch start off by b_a / g (0.7 deg for a 0.12 m/s^2 bias, a 2.4-sigma
+    draw of a consumer part) and stay so until the first turn, which the gyro and the flow measure
+    while the bias turns with the body, or the camera's level reference separates them. Offline the
+    forward filter can start from what that turn found (estimate_all)."""
+    if su.init.static_s <= 0 or not (config.use_accel and config.estimate_accel_bias):
+        return None
+    up = su.init.R0.T @ np.array([0.0, 0.0, 1.0])
+    across = np.eye(3) - np.outer(up, up)
+    for span_s in ACCEL_BIAS_PREFIXES_S:
+        n = int(np.searchsorted(t_ns, t_ns[0] + int(span_s * 1e9)))
+        res = run_filter(t_ns[:n], gyro[:n], accel[:n], su.init.R0, su.init.bias, su.P0, su.noise, config, flow,
+                         su.still[:n])
+        P_ba = res.P_last[6:9, 6:9]
+        if np.sqrt(max(np.linalg.eigvalsh(across @ P_ba @ across).max(), 0.0)) < ACCEL_BIAS_KNOWN * config.accel_bias_sd:
+            return res.accel_bias[-1].copy(), P_ba.copy(), (t_ns[n - 1] - t_ns[0]) * 1e-9
+        if n >= t_ns.size:
+            break
+    return None
 
 
 def _entry(res) -> tuple:
@@ -320,13 +366,21 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                         "noise_scale_cap": ahrs_config.adapt_cap}
         info["ahrs_smoothed"] = {"method": "Rauch-Tung-Striebel over the forward filter's update epochs"}
     if flow is not None:
-        cfg = FilterConfig(use_flow=True)
         gs = gyro_scale_from_flow(t_ns, gyro, init.bias, flow)
+        cfg = FilterConfig(use_flow=True, gyro_scale_sigma=None if gs is None else tuple(float(v) for v in gs.residual))
         gyro_f = gyro
         if gs is not None and gs.applied.any():
             # The flow-informed filters see the gyro with its scale error removed.
             gyro_f = gyro / (1.0 + np.where(gs.applied, gs.scale, 0.0))
-        res = run_filter(t_ns, gyro_f, accel, init.R0, init.bias, P0, noise, cfg, flow, still)
+        # Offline, the forward filter starts from the accelerometer bias the flight's first turns found
+        # (re-levelled with it): its prior twice the first pass's covariance, as those data are used again.
+        found = accel_bias_from_flight(t_ns, gyro_f, accel, su, cfg, flow)
+        R0_f, ba0, P_ba0 = init.R0, None, None
+        if found is not None:
+            ba0, P_ba0 = found[0], 2.0 * found[1]
+            R0_f = initialise(t_ns, gyro, accel, truth_q0, su.segs, accel_bias=ba0).R0
+        res = run_filter(t_ns, gyro_f, accel, R0_f, init.bias, P0, noise, cfg, flow, still, accel_bias0=ba0,
+                         accel_bias_cov0=P_ba0)
         out["fused"] = _entry(res)
         info["fused_updates"] = res.updates  # per sample, bit flags (FilterOutput.updates); not JSON
         info["fused"] = {"flow_used": res.flow_used, "flow_rejected": res.flow_rejected, "accel_used": res.accel_used,
@@ -340,11 +394,14 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                          # What the filter took the gyro's white noise to be at rest and in motion.
                          "gyro_white_rad_s_sqrt_hz": {"at_rest": noise.white, "in_motion": noise.white_moving}}
         if res.accel_bias is not None and cfg.estimate_accel_bias:
-            info["fused"]["accel_bias_m_s2"] = {"end": [round(float(v), 4) for v in res.accel_bias[-1]],
-                                                "frame": "body (FLU)"}
+            info["fused"]["accel_bias_m_s2"] = {
+                "start": [round(float(v), 4) for v in res.accel_bias[0]],
+                "start_from_first_s": None if found is None else round(found[2], 1),
+                "end": [round(float(v), 4) for v in res.accel_bias[-1]], "frame": "body (FLU)"}
         if gs is not None:
             info["fused"]["gyro_scale_from_flow"] = {
                 "scale": [round(float(v), 6) for v in gs.scale], "sigma": [round(float(v), 6) for v in gs.sigma],
+                "residual": [round(float(v), 6) for v in gs.residual],
                 "pairs": gs.pairs, "applied": [bool(v) for v in gs.applied]}
         R_end, b_end, P_end, source = final_prior(t_ns, gyro_f, accel, res, noise, su.segs)
         bwd = run_backward(t_ns, gyro_f, accel, R_end, b_end, P_end, noise, cfg, flow, still)
