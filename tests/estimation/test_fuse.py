@@ -187,3 +187,71 @@ def test_the_cameras_vertical_holds_the_tilt_where_the_accelerometer_misleads():
     assert tilt_rmse(without) > 0.6  # gravity takes the accelerations for tilt (measured 0.83 deg)
     assert tilt_rmse(with_cam) < 0.5 * tilt_rmse(without)
     assert with_cam.accel_used < without.accel_used  # in motion the camera's vertical supersedes gravity's
+
+
+def _survey_imu(bias_accel, scale_gyro=np.zeros(3), seed=0):
+    """A coupled survey's IMU (still start, turns), with a known accelerometer bias and gyro scale."""
+    from pipeline.sim.trajectory import SurveyPlan, survey_flight
+
+    plan = SurveyPlan(duration_s=150.0, altitude_m=25.0, static_start_s=15.0)
+    traj = survey_flight(plan)
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, plan.duration_s, 1.0 / 200.0)
+    R_true = traj.rotation(t)
+    gyro = (1.0 + scale_gyro) * traj.angular_velocity(t) + rng.normal(0, 2e-4 * np.sqrt(200.0), (t.size, 3))
+    accel = traj.specific_force(t, R_true) + bias_accel + rng.normal(0, 0.02, (t.size, 3))
+    return np.round(t * 1e9).astype(np.int64), gyro, accel, R_true
+
+
+def test_the_first_turns_find_the_accelerometer_bias_that_the_still_start_takes_for_tilt():
+    from pipeline.estimation.fuse import accel_bias_from_flight, filter_setup, initialise
+    from pipeline.so3 import quat_from_matrix
+
+    bias = np.array([0.04, -0.12, 0.02])  # 0.7 deg of roll at the still start
+    t, gyro, accel, R_true = _survey_imu(bias)
+    su = filter_setup(t, gyro, accel, GyroNoise(2e-4, 1e-5), quat_from_matrix(R_true[0]))
+
+    def tilt_deg(R):
+        return np.degrees(np.arccos(np.clip((R.T @ [0.0, 0.0, 1.0]) @ (R_true[0].T @ [0.0, 0.0, 1.0]), -1, 1)))
+
+    assert tilt_deg(su.init.R0) > 0.6
+    found = accel_bias_from_flight(t, gyro, accel, su, FilterConfig(use_flow=False), None)
+    assert found is not None
+    b, P_b, span_s = found
+    print(b, np.sqrt(np.diag(P_b)), span_s)
+    assert span_s <= 120.0  # the survey's first turns, not the whole flight
+    # Gravity and the gyro alone (no flow, no camera) over the first 60 s: measured [0.045, -0.087]
+    # with sigma 0.041 on both.
+    np.testing.assert_allclose(b[:2], bias[:2], atol=0.05)
+    assert np.all(np.abs(b[:2] - bias[:2]) < 2.0 * np.sqrt(np.diag(P_b))[:2])  # inside its own 2 sigma
+    # Re-levelled with it, the still start's tilt is the bias's error over g (0.72 -> 0.2 deg).
+    assert tilt_deg(initialise(t, gyro, accel, None, su.segs, accel_bias=b).R0) < 0.5 * tilt_deg(su.init.R0)
+    # Without a still start there is nothing to re-level: no first pass.
+    su_moving = dataclasses.replace(su, init=dataclasses.replace(su.init, static_s=0.0))
+    assert accel_bias_from_flight(t, gyro, accel, su_moving, FilterConfig(use_flow=False), None) is None
+
+
+def test_the_flows_yaw_scale_is_applied_when_well_determined_even_if_small():
+    """-0.04 % of yaw scale, 0.14 deg of heading a full turn, is about 2 sigma of its own fit here: not
+    significant, still a better guess than zero, so applied (combined with the 0.5 % prior)."""
+    from pipeline.estimation.fuse import SCALE_PRIOR_SIGMA, gyro_scale_from_flow
+
+    scale = np.array([0.0, 0.0, -0.0004])
+    t, gyro, accel, R_true = _survey_imu(np.zeros(3), scale)
+    # Flow pairs at 20 fps: the true relative rotation (body), 0.003 deg noise.
+    rng = np.random.default_rng(1)
+    k0 = np.arange(0, t.size - 10, 10)
+    k1 = k0 + 10
+    from scipy.spatial.transform import Rotation
+
+    rel = (Rotation.from_matrix(R_true[k0]).inv() * Rotation.from_matrix(R_true[k1])).as_rotvec()
+    sd = np.radians(0.003)
+    flow = {"t0_ns": t[k0], "t1_ns": t[k1], "rotvec": rel + rng.normal(0, sd, rel.shape),
+            "cov": np.tile(np.eye(3) * sd**2, (k0.size, 1, 1)), "ok": np.ones(k0.size, bool)}
+    gs = gyro_scale_from_flow(t, gyro, np.zeros(3), flow)
+    print(gs)
+    assert abs(gs.scale[2]) < 3.0 * gs.sigma[2]  # not significant
+    assert gs.applied[2] and abs(gs.scale[2] - scale[2]) < 2.0 * gs.sigma[2]
+    assert gs.residual[2] < 0.2 * SCALE_PRIOR_SIGMA
+    # Roll and pitch hardly turn on a survey: their fits are not believed, nothing is applied there.
+    assert not gs.applied[:2].any() and np.all(gs.scale[:2] == 0.0) and np.all(gs.residual[:2] == SCALE_PRIOR_SIGMA)
