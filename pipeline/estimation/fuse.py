@@ -327,13 +327,10 @@ def accel_bias_from_flight(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray
         P_ba = res.P_last[6:9, 6:9]
         P_across = across @ P_ba @ across
         if np.sqrt(max(np.linalg.eigvalsh(P_across).max(), 0.0)) < ACCEL_BIAS_KNOWN * config.accel_bias_sd:
-            b = res.accel_bias[-1]
-            # Positive-part James-Stein shrinkage towards zero by the estimate's significance across
-            # the vertical (chi-square, 2 dof): a tactical part's bias (~0.005 m/s^2) is far below
-            # this pass's sigma (~0.035), and taken as found it would tilt the start instead.
-            chi2 = float((across @ b) @ np.linalg.pinv(P_across, rcond=1e-9) @ (across @ b))
-            shrink = max(0.0, 1.0 - 2.0 / chi2) if chi2 > 0.0 else 0.0
-            return shrink * b, P_ba.copy(), (t_ns[n - 1] - t_ns[0]) * 1e-9
+            # The filter's estimate is already the posterior under the prior accel_bias_sd: no further
+            # shrinkage (a James-Stein shrink by its significance was tried: 0.11 deg worse summed over
+            # five warm-up flights, 0.05 better over the nine dynamics flights).
+            return res.accel_bias[-1].copy(), P_ba.copy(), (t_ns[n - 1] - t_ns[0]) * 1e-9
         if n >= t_ns.size:
             break
     return None
