@@ -116,11 +116,11 @@ class FilterConfig:
     # frame-to-frame rotation wrong in proportion to the rotation; added to the flow's covariance.
     # (As rate-proportional process noise instead, the flow kept the heading through a yaw spin but
     # gravity then pulled the tilt more: fused tilt 0.36 -> 0.65 deg on the simulated kinds.)
+    # Per axis of the pair's rotation (sigma_i = e |r_i|: a yaw turn does not widen roll and pitch).
+    # The scale fit's own residual once corrected (~0.05 % about the optical axis) was tried in its
+    # place: 0.24 deg worse summed over five warm-up flights, the flow's own turn errors then going
+    # into the heading.
     flow_scale_error: float = 0.005
-    # Per body axis, the gyro's scale error left after the flow's own estimate of it
-    # (fuse.gyro_scale_from_flow: ~0.05 % about a downward camera's optical axis, where the flow's
-    # rotation does not depend on the focal length); None: flow_scale_error on every axis.
-    gyro_scale_sigma: tuple[float, float, float] | None = None
     # Floor on each flow pair's sigma: the pairs now reach 0.003-0.004 deg median error over textured
     # ground (0.005 held them back: nine simulated flights' fused RMSE summed 5.31 deg against 5.18
     # at 0.0025 and 5.17 with no floor).
@@ -726,7 +726,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
                     for r in range(3):
                         for c in range(3):
                             FRm[r, c] = flow_cov[j, r, c]
-                        FRm[r, r] += flow_floor**2 + (flow_scale_error[r] * flow_r[j, r]) ** 2
+                        FRm[r, r] += flow_floor**2 + (flow_scale_error * flow_r[j, r]) ** 2
                     # T = J Pbb0; JPJ = T J^T; C = [R01^T P0b J^T + JPJ + Sig ; T^T] (Pbb0 symmetric).
                     _mm3(J, Pbb0, FT)
                     _mm3T(FT, J, FJPJ)
@@ -924,9 +924,6 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
     # The angle noise of each step (the one ending at sample k): N at rest, N in motion elsewhere.
     q_step = np.full(t_ns.size, float(noise.white**2))
     q_step[~np.asarray(still, bool)] = float(noise.white_moving**2)
-    # The gyro's scale error predicts each pair's rotation wrong in proportion to it, axis by axis.
-    scale_sigma = np.ascontiguousarray(np.full(3, float(config.flow_scale_error)) if config.gyro_scale_sigma is None
-                                       else np.asarray(config.gyro_scale_sigma, dtype=np.float64))
     # The accelerometer bias joins the state with its prior (uncorrelated with the rest), or is held
     # at its prior value (covariance and walk zero) when not estimated.
     P9 = np.zeros((9, 9))
@@ -945,7 +942,7 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         bool(config.use_accel), bool(config.use_flow and len(order) > 0), float(config.accel_noise_rad),
         float(config.accel_gate_g), float(config.accel_gate_rate), float(config.flow_gate),
         max(int(round(config.accel_window_s / max(np.median(np.diff(t_ns)) * 1e-9, 1e-6))), 1),
-        scale_sigma, float(config.flow_floor_rad), int(config.recover_after),
+        float(config.flow_scale_error), float(config.flow_floor_rad), int(config.recover_after),
         float(config.recover_bias_rad_s), np.ascontiguousarray(still, dtype=np.int64), float(noise.white**2),
         float(config.accel_tilt_floor_rad**2) if config.use_accel else 0.0, bool(config.adaptive_noise),
         float(config.adapt_weight_accel), float(config.adapt_weight_flow), float(config.accel_gate),

@@ -229,13 +229,12 @@ class GyroScale:
     sigma: np.ndarray  # (3,) the fit's 1-sigma
     pairs: int  # flow pairs with rotation enough to inform it
     applied: np.ndarray  # (3,) bool: well determined and plausible, so corrected
-    residual: np.ndarray  # (3,) 1-sigma of the scale error left after the correction
 
 
 SCALE_MIN_ROTATION_RAD = np.radians(1.0)  # pairs turning less say more about the bias than the scale
 SCALE_MAX = 0.03  # a consumer MEMS gyro's scale error is ~0.5 %; beyond 3 % the fit is not believed
 SCALE_MAX_SIGMA = 1e-3
-SCALE_PRIOR_SIGMA = 0.005  # a consumer MEMS gyro's scale-factor spread (FilterConfig.flow_scale_error)
+SCALE_PRIOR_SIGMA = 0.005  # a consumer MEMS gyro's scale-factor spread (as FilterConfig.flow_scale_error)
 
 
 def gyro_scale_from_flow(t_ns: np.ndarray, gyro: np.ndarray, bias: np.ndarray, flow: dict | None) -> GyroScale | None:
@@ -253,9 +252,8 @@ def gyro_scale_from_flow(t_ns: np.ndarray, gyro: np.ndarray, bias: np.ndarray, f
     combined with the prior spread SCALE_PRIOR_SIGMA (s p^2 / (p^2 + sigma^2)) and applied, whether
     or not it is significant: a fit to 0.05 % is a better guess than zero (a 3-sigma test left the
     yaw scale of -0.09 % uncorrected on three simulated flights, 0.3 deg of heading per full turn).
-    ``residual`` is what remains, the posterior sigma there and the prior elsewhere, for the
-    filter's flow weighting (FilterConfig.gyro_scale_sigma). The rotation about a downward camera's
-    optical axis does not depend on its focal length, so it is the yaw scale this finds."""
+    The rotation about a downward camera's optical axis does not depend on its focal length, so it
+    is the yaw scale this finds."""
     if flow is None or len(flow["t0_ns"]) == 0:
         return None
     ok = np.asarray(flow["ok"], bool)
@@ -264,8 +262,7 @@ def gyro_scale_from_flow(t_ns: np.ndarray, gyro: np.ndarray, bias: np.ndarray, f
     inside = (t0 >= t_ns[0]) & (t1 <= t_ns[-1])
     fast = inside & (np.linalg.norm(r_flow, axis=1) > SCALE_MIN_ROTATION_RAD)
     if fast.sum() < 20:
-        return GyroScale(np.zeros(3), np.full(3, np.inf), int(fast.sum()), np.zeros(3, bool),
-                         np.full(3, SCALE_PRIOR_SIGMA))
+        return GyroScale(np.zeros(3), np.full(3, np.inf), int(fast.sum()), np.zeros(3, bool))
     # The gyro's rotation over each pair: the integral of (w - b0), trapezoid on a cumulative sum
     # (over 50 ms the rotation's axis barely moves, so the rotation vector is this integral).
     w = gyro - bias
@@ -295,9 +292,7 @@ def gyro_scale_from_flow(t_ns: np.ndarray, gyro: np.ndarray, bias: np.ndarray, f
         scale[i], sigma[i] = x[0], float(np.sqrt(np.linalg.inv(ATA)[0, 0] * s2))
     applied = (sigma < SCALE_MAX_SIGMA) & (np.abs(scale) < SCALE_MAX)
     p2, s2 = SCALE_PRIOR_SIGMA**2, np.where(applied, sigma, 1.0) ** 2
-    posterior = np.where(applied, scale * p2 / (p2 + s2), 0.0)
-    residual = np.where(applied, np.sqrt(p2 * s2 / (p2 + s2)), SCALE_PRIOR_SIGMA)
-    return GyroScale(posterior, sigma, int(fast.sum()), applied, residual)
+    return GyroScale(np.where(applied, scale * p2 / (p2 + s2), 0.0), sigma, int(fast.sum()), applied)
 
 
 ACCEL_BIAS_PREFIXES_S = (60.0, 120.0, 240.0)  # the flight's starts a first pass tries, in turn
@@ -370,8 +365,8 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                         "noise_scale_cap": ahrs_config.adapt_cap}
         info["ahrs_smoothed"] = {"method": "Rauch-Tung-Striebel over the forward filter's update epochs"}
     if flow is not None:
+        cfg = FilterConfig(use_flow=True)
         gs = gyro_scale_from_flow(t_ns, gyro, init.bias, flow)
-        cfg = FilterConfig(use_flow=True, gyro_scale_sigma=None if gs is None else tuple(float(v) for v in gs.residual))
         gyro_f = gyro
         if gs is not None and gs.applied.any():
             # The flow-informed filters see the gyro with its scale error removed.
@@ -405,7 +400,6 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
         if gs is not None:
             info["fused"]["gyro_scale_from_flow"] = {
                 "scale": [round(float(v), 6) for v in gs.scale], "sigma": [round(float(v), 6) for v in gs.sigma],
-                "residual": [round(float(v), 6) for v in gs.residual],
                 "pairs": gs.pairs, "applied": [bool(v) for v in gs.applied]}
         R_end, b_end, P_end, source = final_prior(t_ns, gyro_f, accel, res, noise, su.segs)
         bwd = run_backward(t_ns, gyro_f, accel, R_end, b_end, P_end, noise, cfg, flow, still)

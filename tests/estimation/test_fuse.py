@@ -233,7 +233,7 @@ def test_the_first_turns_find_the_accelerometer_bias_that_the_still_start_takes_
 def test_the_flows_yaw_scale_is_applied_when_well_determined_even_if_small():
     """-0.04 % of yaw scale, 0.14 deg of heading a full turn, is about 2 sigma of its own fit here: not
     significant, still a better guess than zero, so applied (combined with the 0.5 % prior)."""
-    from pipeline.estimation.fuse import SCALE_PRIOR_SIGMA, gyro_scale_from_flow
+    from pipeline.estimation.fuse import gyro_scale_from_flow
 
     scale = np.array([0.0, 0.0, -0.0004])
     t, gyro, accel, R_true = _survey_imu(np.zeros(3), scale)
@@ -251,6 +251,6 @@ def test_the_flows_yaw_scale_is_applied_when_well_determined_even_if_small():
     print(gs)
     assert abs(gs.scale[2]) < 3.0 * gs.sigma[2]  # not significant
     assert gs.applied[2] and abs(gs.scale[2] - scale[2]) < 2.0 * gs.sigma[2]
-    assert gs.residual[2] < 0.2 * SCALE_PRIOR_SIGMA
     # Roll and pitch hardly turn on a survey: their fits are not believed, nothing is applied there.
-    assert not gs.applied[:2].any() and np.all(gs.scale[:2] == 0.0) and np.all(gs.residual[:2] == SCALE_PRIOR_SIGMA)
+    assert not gs.applied[:2].any() and np.all(gs.scale[:2] == 0.0)
+
