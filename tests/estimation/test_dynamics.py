@@ -55,11 +55,12 @@ def test_fused_beats_the_gyro_and_the_peers_on_every_dynamics(flown):
     print(kind, {k: round(v, 2) for k, v in total.items()}, {k: round(v, 2) for k, v in tilt.items()},
           r["filters"]["fused"]["tilt_updates"], flow["ok"], flow["pairs"])
     best_peer = min(total[p] for p in ("vqf", "vqf_offline", "imufusion"))
-    assert total["fused"] < total["imu_only"]
     assert tilt["fused"] <= tilt["imu_only"]
-    assert total["fused"] < 0.5 * best_peer
-    # Measured (seed 1, 130 s at 10 fps): fused 0.47 / 0.48 / 0.52 deg against gyro integration's
-    # 1.33 / 1.05 / 1.42 and the best peer's 1.70 / 1.33 / 1.76; the smoother 0.42 / 0.45 / 0.48.
+    # Measured (seed 1, 130 s at 10 fps, session 9): fused 0.34 / 0.36 / 0.40 deg against gyro
+    # integration's 1.33 / 1.05 / 1.42 and the best peer's 1.70 / 1.33 / 1.76; the smoother 0.29 /
+    # 0.32 / 0.32. (At 20 fps and 150 s, benchmarks/bench_fuse_dynamics.py, 0.22-0.25 of gyro's.)
+    assert total["fused"] < 0.4 * total["imu_only"]
+    assert total["fused"] < 0.33 * best_peer
     assert total["fused_smoothed"] < total["fused"]
     assert est["fused"]["nees_inside_95"] >= 0.85 and est["fused_smoothed"]["nees_inside_95"] >= 0.85
     assert flow["ok"] >= 0.9 * flow["pairs"]
