@@ -119,36 +119,50 @@ def _mm6(A, B, out, transpose_b):
 
 @numba.njit(cache=True)
 def _combine(Rf, bf, Pf, f_at, Rb, bb, Pb_in, b_at, tilt_floor2, keep_heading, unknown_heading_var):
-    """``Pf[f_at[k]]``, ``Pb_in[b_at[k]]``: the passes' covariances at sample k (one per epoch)."""
+    """``Pf[f_at[k]]``, ``Pb_in[b_at[k]]``: the passes' covariances at sample k (one per epoch).
+
+    Both covariances change only at their epochs, so over a run of samples where neither changes
+    (a segment) S0 = P_f + P_b is one matrix: inverted once, at the segment's first sample. The
+    heading inflation V u u^T (u: world up in the backward body axes) follows the body at every
+    sample and is a rank-one term, so S^-1 = S0^-1 - c g g^T with g = S0^-1 U, U = (u, 0),
+    c = V / (1 + V U^T g) (Sherman-Morrison), and the gain K = P_f S^-1 costs O(36) a sample
+    instead of a 6x6 solve. The combined covariance is kept per segment (taken at its first
+    sample, P_at indexing it), as the passes keep theirs per epoch."""
     n = Rf.shape[0]
     R = np.empty_like(Rf)
     bias = np.empty_like(bf)
     P = np.empty((n, 6, 6))
+    P_at = np.empty(n, np.int32)
     dx = np.empty(6)
     dR = np.empty((3, 3))
     Jr = np.empty((3, 3))
     d = np.empty(6)
     Pb = np.empty((6, 6))
     S = np.empty((6, 6))
-    X = np.empty((6, 6))
+    Si = np.empty((6, 6))
+    X0 = np.empty((6, 6))
     K = np.empty((6, 6))
     IK = np.empty((6, 6))
     T = np.empty((6, 6))
     Pk = np.empty((6, 6))
     T2 = np.empty((6, 6))
     Pfk = np.empty((6, 6))
+    EYE = np.eye(6)
     A3 = np.empty((3, 3))
     B3 = np.empty((3, 3))
     r = np.empty(3)
     u = np.empty(3)
+    gv = np.empty(6)
+    cv = np.empty(6)
     SA = np.empty((6, 6))  # _solve6's scratch
+    n_seg = -1
+    last_f = -1
+    last_b = -1
     # No array is reassigned or sliced inside the loop: numba reference-counts each at every iteration.
     for k in range(n):
         fk = f_at[k]
         bk = b_at[k]
-        for i in range(6):
-            for j in range(6):
-                Pfk[i, j] = Pf[fk, i, j]
+        new_segment = fk != last_f or bk != last_b
         for i in range(3):  # B3 = Rf^T Rb
             for j in range(3):
                 B3[i, j] = Rf[k, 0, i] * Rb[k, 0, j] + Rf[k, 1, i] * Rb[k, 1, j] + Rf[k, 2, i] * Rb[k, 2, j]
@@ -157,44 +171,35 @@ def _combine(Rf, bf, Pf, f_at, Rb, bb, Pb_in, b_at, tilt_floor2, keep_heading, u
             d[i] = r[i]
             d[3 + i] = bb[k, i] - bf[k, i]
             u[i] = Rb[k, 2, i]  # world up in the backward body axes (third row of R_b)
+        if new_segment:
+            last_f = fk
+            last_b = bk
+            for i in range(6):
+                for j in range(6):
+                    Pfk[i, j] = Pf[fk, i, j]
+                    Pb[i, j] = Pb_in[bk, i, j]
+            for i in range(6):
+                for j in range(6):
+                    S[i, j] = 0.5 * (Pfk[i, j] + Pb[i, j] + Pfk[j, i] + Pb[j, i])
+            _solve6(S, EYE, Si, SA)  # S0^-1
+            _mm6(Si, Pfk, X0, False)  # S0^-1 P_f
+        # g = S0^-1 U, alpha = U^T g, c = U^T S0^-1 P_f: the rank-one correction of X = S^-1 P_f.
+        alpha = 0.0
         for i in range(6):
-            for j in range(6):
-                Pb[i, j] = Pb_in[bk, i, j]
+            gv[i] = Si[i, 0] * u[0] + Si[i, 1] * u[1] + Si[i, 2] * u[2]
+            cv[i] = u[0] * X0[0, i] + u[1] * X0[1, i] + u[2] * X0[2, i]
         for i in range(3):
-            for j in range(3):
-                Pb[i, j] += unknown_heading_var * u[i] * u[j]
+            alpha += u[i] * gv[i]
+        coef = unknown_heading_var / (1.0 + unknown_heading_var * alpha)
         for i in range(6):
             for j in range(6):
-                S[i, j] = 0.5 * (Pfk[i, j] + Pb[i, j] + Pfk[j, i] + Pb[j, i])
-        _solve6(S, Pfk, X, SA)  # X = S^-1 P_f, so K = P_f S^-1 = X^T (both symmetric)
-        for i in range(6):
-            for j in range(6):
-                K[i, j] = X[j, i]
+                K[i, j] = X0[j, i] - coef * gv[j] * cv[i]  # K = P_f S^-1 = X^T (both symmetric)
         if keep_heading:
             # K' = M K with M removing the rotation about world up from the attitude rows.
             for j in range(6):
                 proj = u[0] * K[0, j] + u[1] * K[1, j] + u[2] * K[2, j]
                 for i in range(3):
                     K[i, j] -= u[i] * proj
-            # Joseph form: P = (I - K) P_f (I - K)^T + K P_b K^T.
-            for i in range(6):
-                for j in range(6):
-                    IK[i, j] = (1.0 if i == j else 0.0) - K[i, j]
-            _mm6(IK, Pfk, T, False)
-            _mm6(T, IK, Pk, True)
-            _mm6(K, Pb, T, False)
-            _mm6(T, K, T2, True)
-            for i in range(6):
-                for j in range(6):
-                    Pk[i, j] += T2[i, j]
-        else:
-            _mm6(K, Pfk, T, False)
-            for i in range(6):
-                for j in range(6):
-                    Pk[i, j] = Pfk[i, j] - T[i, j]
-        for i in range(6):
-            for j in range(6):
-                T2[i, j] = 0.5 * (Pk[i, j] + Pk[j, i])
         for i in range(6):
             s = 0.0
             for j in range(6):
@@ -209,12 +214,38 @@ def _combine(Rf, bf, Pf, f_at, Rb, bb, Pb_in, b_at, tilt_floor2, keep_heading, u
                 R[k, i, j] = A3[i, j]
         for i in range(3):
             bias[k, i] = bf[k, i] + dx[3 + i]
-        if tilt_floor2 > 0.0:
-            _tilt_floor(A3, T2, tilt_floor2)  # the filters' floor, kept in the combination
-        for i in range(6):
-            for j in range(6):
-                P[k, i, j] = T2[i, j]
-    return R, bias, P
+        if new_segment:
+            n_seg += 1
+            if keep_heading:
+                # Joseph form: P = (I - K) P_f (I - K)^T + K P_b K^T (P_b with the heading inflation).
+                for i in range(3):
+                    for j in range(3):
+                        Pb[i, j] += unknown_heading_var * u[i] * u[j]
+                for i in range(6):
+                    for j in range(6):
+                        IK[i, j] = (1.0 if i == j else 0.0) - K[i, j]
+                _mm6(IK, Pfk, T, False)
+                _mm6(T, IK, Pk, True)
+                _mm6(K, Pb, T, False)
+                _mm6(T, K, T2, True)
+                for i in range(6):
+                    for j in range(6):
+                        Pk[i, j] += T2[i, j]
+            else:
+                _mm6(K, Pfk, T, False)
+                for i in range(6):
+                    for j in range(6):
+                        Pk[i, j] = Pfk[i, j] - T[i, j]
+            for i in range(6):
+                for j in range(6):
+                    T2[i, j] = 0.5 * (Pk[i, j] + Pk[j, i])
+            if tilt_floor2 > 0.0:
+                _tilt_floor(A3, T2, tilt_floor2)  # the filters' floor, kept in the combination
+            for i in range(6):
+                for j in range(6):
+                    P[n_seg, i, j] = T2[i, j]
+        P_at[k] = n_seg
+    return R, bias, P[:n_seg + 1], P_at
 
 
 def combine_two_filters(fwd: FilterOutput, bwd: FilterOutput, tilt_floor_rad: float = 0.0,
@@ -231,13 +262,13 @@ def combine_two_filters(fwd: FilterOutput, bwd: FilterOutput, tilt_floor_rad: fl
     moves the heading through its forward correlation with the bias, a linearisation of many seconds
     of turns that moved it the wrong way (smoothed heading errors 1.5-2x the forward's on the
     simulated kinds); the covariance then follows the gain actually used (Joseph form, valid for any
-    gain). One numba loop over the samples (6x6 algebra each)."""
+    gain). One numba loop over the samples (6x6 algebra once a segment, O(36) a sample)."""
     c = np.ascontiguousarray
     def at(out: FilterOutput) -> np.ndarray:
         return np.arange(out.R.shape[0], dtype=np.int32) if out.P_at is None else c(out.P_at, dtype=np.int32)
 
-    R, bias, P = _combine(c(fwd.R), c(fwd.bias), c(fwd.P), at(fwd), c(bwd.R), c(bwd.bias), c(bwd.P), at(bwd),
-                          float(tilt_floor_rad**2), bool(keep_forward_heading), float(UNKNOWN_HEADING_VAR))
+    R, bias, P, P_at = _combine(c(fwd.R), c(fwd.bias), c(fwd.P), at(fwd), c(bwd.R), c(bwd.bias), c(bwd.P), at(bwd),
+                                float(tilt_floor_rad**2), bool(keep_forward_heading), float(UNKNOWN_HEADING_VAR))
     return FilterOutput(R, bias, P, fwd.flow_used + bwd.flow_used,
                         fwd.flow_rejected + bwd.flow_rejected, fwd.accel_used + bwd.accel_used,
-                        fwd.zero_rate_used + bwd.zero_rate_used)
+                        fwd.zero_rate_used + bwd.zero_rate_used, P_at=P_at)
