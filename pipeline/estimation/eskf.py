@@ -140,6 +140,13 @@ class FilterConfig:
     # In motion, no gravity update within this time of an accepted camera tilt update: the specific
     # force's direction carries the accelerations, the ground's normal does not.
     camera_supersedes_gravity_s: float = 3.0
+    # The camera's tilt updates correct the attitude and the gyro bias, not the accelerometer bias
+    # (a Schmidt update: its gain rows zero). The tilt error a camera update finds is mostly what
+    # accelerations made of gravity before it (the vehicle accelerating out of a hover before the
+    # camera has parallax), which the tilt-bias correlation put into the bias: 0.07 m/s^2 on the
+    # demo's first camera update, 0.35 deg of tilt in its gravity-only descent. Considered: nine
+    # dynamics flights' fused summed 2.77 -> 2.59 deg, the demo 0.26 -> 0.22 deg.
+    camera_tilt_considers_accel_bias: bool = True
     # The accelerometer's bias as a state (body frame): gravity measures the vertical plus the bias's
     # part across it (0.05 m/s^2 is 0.3 deg), the camera's ground normal measures the vertical alone,
     # and turns rotate the bias against gravity; so in flight the bias is learned and gravity then gives
@@ -457,6 +464,39 @@ def _apply(R, b, P, y, C, Sy, gate):
 
 
 @numba.njit(cache=True)
+def _apply_estimating(R, b, P, y, C, Sy, gate, n_est):
+    """As _apply, but only the first ``n_est`` states are corrected (a Schmidt update: the rest are
+    considered, their gain rows zero): P <- P - K C^T - C K^T + K Sy K^T with K = [C_s Sy^-1; 0],
+    which leaves the considered block alone and is exact for any gain."""
+    Si = _inv3(Sy, np.empty((3, 3)))
+    d2 = _quad3(y, Si)
+    if d2 > gate:
+        return False, d2
+    nx = P.shape[0]
+    K = np.zeros((nx, 3))
+    dx = np.zeros(nx)
+    for r in range(n_est):
+        for c in range(3):
+            K[r, c] = C[r, 0] * Si[0, c] + C[r, 1] * Si[1, c] + C[r, 2] * Si[2, c]
+        dx[r] = K[r, 0] * y[0] + K[r, 1] * y[1] + K[r, 2] * y[2]
+    _rotate_by(R, dx[0:3])
+    for i in range(nx - 3):
+        b[i] += dx[3 + i]
+    KS = np.empty((nx, 3))  # K Sy
+    for r in range(nx):
+        for c in range(3):
+            KS[r, c] = K[r, 0] * Sy[0, c] + K[r, 1] * Sy[1, c] + K[r, 2] * Sy[2, c]
+    for r in range(nx):
+        for c in range(r, nx):
+            v = P[r, c]
+            for m in range(3):
+                v += -K[r, m] * C[c, m] - C[r, m] * K[c, m] + KS[r, m] * K[c, m]
+            P[r, c] = v
+            P[c, r] = v
+    return True, d2
+
+
+@numba.njit(cache=True)
 def _update(R, b, P, y, H, Rm, gate):
     """Standard update for a measurement linear in the error state (H: 3 x 9)."""
     C = np.empty((P.shape[0], 3))
@@ -508,7 +548,7 @@ def _adapt_noise(adapt, d2_nominal, dof, weight, huber_k, cap):
 
 
 @numba.njit(cache=True)
-def _apply_camera_tilt(R, b, P, up, cov, R_meas, H, floor2, gate):
+def _apply_camera_tilt(R, b, P, up, cov, R_meas, H, floor2, gate, n_est):
     """World up measured in the body frame by the camera (the ground's normal) when the attitude was
     ``R_meas``: rotated into the current body frame, H = [[up_b]x, 0], noise its covariance (rank 2,
     the radial direction carries no information) plus ``floor2`` I."""
@@ -522,7 +562,7 @@ def _apply_camera_tilt(R, b, P, up, cov, R_meas, H, floor2, gate):
     C = np.empty((P.shape[0], 3))
     Sy = np.empty((3, 3))
     _gain_terms(P, H, Rm, C, Sy)
-    return _apply(R, b, P, fb - h, C, Sy, gate)
+    return _apply_estimating(R, b, P, fb - h, C, Sy, gate, n_est)
 
 
 @numba.njit(cache=True)
@@ -574,7 +614,7 @@ def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, a
 @numba.njit(cache=True)
 def _apply_waiting(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, pend_cam, cam_f, cam_C, R_pend_cam,
                    accel_sigma, H, tilt_floor2, adapt, adapt_on, adapt_weight, accel_gate, adapt_cap, cam_floor2,
-                   cam_gate, counts, updates, k, t_now, last_cam):
+                   cam_gate, cam_n_est, counts, updates, k, t_now, last_cam):
     """Every measurement that waited (zero rate, gravity, camera tilt), applied now that no flow pair
     is open; ``counts`` (zero rate, gravity used, camera used, camera rejected) and ``updates[k]`` are
     updated in place, and R, b, P. Returns the time of the last camera tilt update."""
@@ -585,7 +625,7 @@ def _apply_waiting(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, p
         counts[1] += used
         updates[k] |= (1 if used else 0) | (4 if pend_zr else 0)
     if pend_cam:
-        used, d2 = _apply_camera_tilt(R, b, P, cam_f, cam_C, R_pend_cam, H, cam_floor2, cam_gate)
+        used, d2 = _apply_camera_tilt(R, b, P, cam_f, cam_C, R_pend_cam, H, cam_floor2, cam_gate, cam_n_est)
         counts[2] += used
         counts[3] += not used
         if used:
@@ -599,7 +639,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
          use_accel, use_flow, accel_sigma, accel_gate_g, accel_gate_rate, flow_gate, accel_every,
          flow_scale_error, flow_floor, recover_after, recover_bias, still, q_white, tilt_floor2,
          adapt_on, adapt_w_accel, adapt_w_flow, accel_gate, accel_change_gate, adapt_cap,
-         cam_t, cam_up, cam_cov, cam_floor2, cam_gate, cam_hold_ns, tilt_rate_gate):
+         cam_t, cam_up, cam_cov, cam_floor2, cam_gate, cam_hold_ns, tilt_rate_gate, cam_n_est):
     n = t_ns.shape[0]
     # Every row is written below: np.empty spares a pass over ~400 bytes a sample (zeroing 100 MB of
     # covariances took a fifth of the filter's time).
@@ -765,7 +805,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
                 last_cam = _apply_waiting(
                     R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend, pend_cam, cam_f, cam_C,
                     R_pend_cam, accel_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate, adapt_cap,
-                    cam_floor2, cam_gate, counts, updates, k + 1, t_evt, last_cam)
+                    cam_floor2, cam_gate, cam_n_est, counts, updates, k + 1, t_evt, last_cam)
                 pend_acc = pend_zr = pend_cam = False
             else:
                 R_clone[:, :] = R
@@ -851,7 +891,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
             last_cam = _apply_waiting(
                 R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend, pend_cam, cam_f, cam_C, R_pend_cam,
                 accel_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate, adapt_cap, cam_floor2,
-                cam_gate, counts, updates, k + 1, tb, last_cam)
+                cam_gate, cam_n_est, counts, updates, k + 1, tb, last_cam)
             pend_acc = pend_zr = pend_cam = False
         for r in range(3):
             for c in range(3):
@@ -950,7 +990,7 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         np.ascontiguousarray(cam[0], dtype=np.int64), np.ascontiguousarray(cam[1], dtype=np.float64),
         np.ascontiguousarray(cam[2], dtype=np.float64), float(config.camera_tilt_floor_rad**2),
         float(config.camera_tilt_gate), int(config.camera_supersedes_gravity_s * 1e9),
-        bool(config.gate_tilt_rate_only))
+        bool(config.gate_tilt_rate_only), 6 if config.camera_tilt_considers_accel_bias else 9)
     return FilterOutput(Rs, bs, Ps, int(fu), int(fr), int(au), int(zu), float(sa), float(sf), float(ma), float(mf),
                         int(cu), int(cr), upd, bas, P_at, P_last)
 

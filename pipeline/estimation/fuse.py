@@ -132,14 +132,15 @@ def initialise(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, truth_q0: 
 
 
 def final_prior(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, fwd: FilterOutput,
-                noise: GyroNoise, segs) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+                noise: GyroNoise, segs, accel_bias: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
     """The backward filter's prior at the last sample. Bias, roll and pitch from a motionless end where
     the flight has one (information the forward pass never had), else from the forward pass widened
     (tilt +2 deg; bias 0.5 deg/s, a consumer gyro's turn-on spread, so that the backward pass learns it
     afresh and its errors stay independent of the forward's). Heading: the forward's, widened by 10 deg
     about world up; no sensor here measures yaw, so the combination takes no heading from the backward
     pass (combine_two_filters). A wider heading prior makes the EKF's linearisation invent heading
-    information (30 deg: backward heading errors of 30-40 deg with a 12-deg sigma on the demo)."""
+    information (30 deg: backward heading errors of 30-40 deg with a 12-deg sigma on the demo).
+    ``accel_bias`` [m/s^2, body] is taken from the motionless end's specific force before levelling."""
     R_end, b_end = fwd.R[-1].copy(), fwd.bias[-1].copy()
     tilt_var = fwd.covariance(-1)[0:2, 0:2].diagonal().max() + np.radians(2.0) ** 2
     bias_P = fwd.covariance(-1)[3:6, 3:6] + np.eye(3) * max(noise.bias_instability, np.radians(0.5)) ** 2
@@ -147,7 +148,7 @@ def final_prior(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, fwd: Filt
     if segs and segs[-1].stop >= t_ns.size:
         sl = slice(segs[-1].start, segs[-1].stop)
         b_end = gyro[sl].mean(axis=0)
-        up_b = accel[sl].mean(axis=0)
+        up_b = accel[sl].mean(axis=0) - (0.0 if accel_bias is None else accel_bias)
         up_b /= np.linalg.norm(up_b)
         # Tilt the forward's final attitude onto the measured gravity, keeping its heading.
         tilt, _ = Rotation.align_vectors([up_b], [R_end.T @ np.array([0.0, 0.0, 1.0])])  # in body axes
@@ -309,8 +310,8 @@ def accel_bias_from_flight(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray
     A still start cannot tell the accelerometer's bias from tilt: the specific force is R^T g + b_a
     either way, so roll and pitch start off by b_a / g (0.7 deg for a 0.12 m/s^2 bias, a 2.4-sigma
     draw of a consumer part) and stay so until the first turn, which the gyro and the flow measure
-    while the bias turns with the body, or the camera's level reference separates them. Offline the
-    forward filter can start from what that turn found (estimate_all)."""
+    while the bias turns with the body. Offline the forward filter can start from what that turn
+    found (estimate_all)."""
     if su.init.static_s <= 0 or not (config.use_accel and config.estimate_accel_bias):
         return None
     up = su.init.R0.T @ np.array([0.0, 0.0, 1.0])
@@ -320,8 +321,7 @@ def accel_bias_from_flight(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray
         res = run_filter(t_ns[:n], gyro[:n], accel[:n], su.init.R0, su.init.bias, su.P0, su.noise, config, flow,
                          su.still[:n])
         P_ba = res.P_last[6:9, 6:9]
-        P_across = across @ P_ba @ across
-        if np.sqrt(max(np.linalg.eigvalsh(P_across).max(), 0.0)) < ACCEL_BIAS_KNOWN * config.accel_bias_sd:
+        if np.sqrt(max(np.linalg.eigvalsh(across @ P_ba @ across).max(), 0.0)) < ACCEL_BIAS_KNOWN * config.accel_bias_sd:
             # The filter's estimate is already the posterior under the prior accel_bias_sd: no further
             # shrinkage (a James-Stein shrink by its significance was tried: 0.11 deg worse summed over
             # five warm-up flights, 0.05 better over the nine dynamics flights).
@@ -402,7 +402,17 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                 "scale": [round(float(v), 6) for v in gs.scale], "sigma": [round(float(v), 6) for v in gs.sigma],
                 "pairs": gs.pairs, "applied": [bool(v) for v in gs.applied]}
         R_end, b_end, P_end, source = final_prior(t_ns, gyro_f, accel, res, noise, su.segs)
-        bwd = run_backward(t_ns, gyro_f, accel, R_end, b_end, P_end, noise, cfg, flow, still)
+        ba_end, P_ba_end = None, None
+        if source == "motionless end" and found is not None:
+            # A still end takes the bias for tilt as the start does. The backward pass starts from the
+            # forward's final estimate (the whole flight's), twice its covariance, the end re-levelled
+            # with it: the passes then share that estimate, which the combination's six states leave out.
+            # (Its own first 60-120 s from the end instead, as the forward's start: fused_smoothed
+            # above fused on a figure-eight, whose accelerations misled that short span.)
+            ba_end, P_ba_end = res.accel_bias[-1].copy(), 2.0 * res.P_last[6:9, 6:9]
+            R_end, b_end, P_end, source = final_prior(t_ns, gyro_f, accel, res, noise, su.segs, ba_end)
+        bwd = run_backward(t_ns, gyro_f, accel, R_end, b_end, P_end, noise, cfg, flow, still, accel_bias0=ba_end,
+                           accel_bias_cov0=P_ba_end)
         out["fused_smoothed"] = _entry(combine_two_filters(res, bwd, cfg.accel_tilt_floor_rad))
         info["fused_smoothed"] = {"backward_prior": source, "flow_used_backward": bwd.flow_used,
                                   "flow_rejected_backward": bwd.flow_rejected, "accel_used_backward": bwd.accel_used,

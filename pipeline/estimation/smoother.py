@@ -58,18 +58,21 @@ def _negated_bias(P: np.ndarray) -> np.ndarray:
 
 def run_backward(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R_end: np.ndarray, b_end: np.ndarray,
                  P_end: np.ndarray, noise: GyroNoise, config: FilterConfig, flow: dict | None = None,
-                 still: np.ndarray | None = None) -> FilterOutput:
+                 still: np.ndarray | None = None, accel_bias0: np.ndarray | None = None,
+                 accel_bias_cov0: np.ndarray | None = None) -> FilterOutput:
     """The filter run from the last sample to the first; the output is in forward time order and in the
-    forward's conventions (bias b, not -b). ``R_end, b_end, P_end`` are its prior at the last sample."""
+    forward's conventions (bias b, not -b). ``R_end, b_end, P_end`` are its prior at the last sample,
+    ``accel_bias0``, ``accel_bias_cov0`` its accelerometer bias's (the same in either direction)."""
     res = run_filter(-t_ns[::-1], -gyro[::-1], accel[::-1], R_end, -b_end, _negated_bias(P_end), noise, config,
-                     reverse_flow(flow), None if still is None else still[::-1])
+                     reverse_flow(flow), None if still is None else still[::-1], accel_bias0, accel_bias_cov0)
     # Per-epoch covariances reverse with their index (sample k keeps its own): no per-sample copy.
     P_at = None if res.P_at is None else (res.P.shape[0] - 1 - res.P_at[::-1]).astype(np.int32)
     return FilterOutput(res.R[::-1].copy(), -res.bias[::-1], _negated_bias(res.P[::-1]), res.flow_used,
                         res.flow_rejected, res.accel_used, res.zero_rate_used, res.accel_noise_scale,
                         res.flow_noise_scale, camera_tilt_used=res.camera_tilt_used,
                         camera_tilt_rejected=res.camera_tilt_rejected,
-                        updates=None if res.updates is None else res.updates[::-1].copy(), P_at=P_at)
+                        updates=None if res.updates is None else res.updates[::-1].copy(), P_at=P_at,
+                        accel_bias=None if res.accel_bias is None else res.accel_bias[::-1], P_last=res.P_last)
 
 
 @numba.njit(cache=True)
