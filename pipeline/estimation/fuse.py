@@ -416,7 +416,10 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
         out["fused_smoothed"] = _entry(combine_two_filters(res, bwd, cfg.accel_tilt_floor_rad))
         info["fused_smoothed"] = {"backward_prior": source, "flow_used_backward": bwd.flow_used,
                                   "flow_rejected_backward": bwd.flow_rejected, "accel_used_backward": bwd.accel_used,
-                                  "zero_rate_used_backward": bwd.zero_rate_used}
+                                  "zero_rate_used_backward": bwd.zero_rate_used,
+                                  # The backward pass's accelerometer bias at the end (the forward's), or None.
+                                  "backward_accel_bias_m_s2": None if ba_end is None else
+                                  [round(float(v), 4) for v in ba_end]}
     out["imu_only"] = out["imu_only"] + (None,)
     if peers:
         from pipeline.estimation.peers import run_imufusion, run_vqf, run_vqf_offline
