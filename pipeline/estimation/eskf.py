@@ -467,7 +467,8 @@ def _apply(R, b, P, y, C, Sy, gate):
 def _apply_estimating(R, b, P, y, C, Sy, gate, n_est):
     """As _apply, but only the first ``n_est`` states are corrected (a Schmidt update: the rest are
     considered, their gain rows zero): P <- P - K C^T - C K^T + K Sy K^T with K = [C_s Sy^-1; 0],
-    which leaves the considered block alone and is exact for any gain."""
+    which leaves the considered block alone and is exact for any gain. (_apply keeps the shorter
+    P - K C^T, exact for the optimal gain only: it is the flow pairs' hot path.)"""
     Si = _inv3(Sy, np.empty((3, 3)))
     d2 = _quad3(y, Si)
     if d2 > gate:

@@ -254,3 +254,33 @@ def test_the_flows_yaw_scale_is_applied_when_well_determined_even_if_small():
     # Roll and pitch hardly turn on a survey: their fits are not believed, nothing is applied there.
     assert not gs.applied[:2].any() and np.all(gs.scale[:2] == 0.0)
 
+
+
+def test_the_camera_tilt_update_leaves_the_accelerometer_bias_alone():
+    """A Schmidt update: the estimated block's covariance is the Kalman update's, the considered
+    block (the accelerometer bias) and its estimate are untouched."""
+    from pipeline.estimation.eskf import _apply, _apply_estimating
+
+    rng = np.random.default_rng(3)
+    M = rng.normal(size=(9, 9)) * 1e-3
+    P = M @ M.T + np.eye(9) * 1e-6
+    H = np.zeros((3, 9))
+    H[:, 0:3] = rng.normal(size=(3, 3))
+    C = P @ H.T
+    Sy = H @ C + np.eye(3) * 1e-6
+    y = rng.normal(size=3) * 1e-3
+    R1, b1, P1 = np.eye(3), np.arange(6.0), P.copy()
+    R2, b2, P2 = np.eye(3), np.arange(6.0), P.copy()
+    assert _apply(R1, b1, P1, y, C, Sy, 1e9)[0] and _apply_estimating(R2, b2, P2, y, C, Sy, 1e9, 6)[0]
+    np.testing.assert_allclose(R2, R1, atol=1e-15)
+    np.testing.assert_allclose(b2[:3], b1[:3], atol=1e-15)
+    np.testing.assert_array_equal(b2[3:], np.arange(3.0, 6.0))  # the accelerometer bias kept
+    np.testing.assert_allclose(P2[:6, :6], P1[:6, :6], atol=1e-18)
+    np.testing.assert_allclose(P2[6:, :6], P1[6:, :6], atol=1e-18)  # the cross terms as Kalman's
+    np.testing.assert_array_equal(P2[6:, 6:], P[6:, 6:])  # its covariance kept
+    assert np.linalg.eigvalsh(P2).min() > 0
+    # With every state estimated it is the Kalman update.
+    R3, b3, P3 = np.eye(3), np.arange(6.0), P.copy()
+    _apply_estimating(R3, b3, P3, y, C, Sy, 1e9, 9)
+    np.testing.assert_allclose(P3, P1, atol=1e-18)
+    np.testing.assert_allclose(b3, b1, atol=1e-15)
