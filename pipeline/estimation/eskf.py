@@ -433,6 +433,21 @@ def _vertical_measurement(R, R_meas, d, H):
     return Rrel, fb, h
 
 
+@numba.njit(cache=True, inline="always")
+def _correct(R, b, C, Si, y, K, n_est):
+    """The gain's first ``n_est`` rows K = C Si (the others left as they are) and the state corrected
+    by K y: the attitude rotated, both biases (``b``: gyro, accel) added to."""
+    nx = C.shape[0]
+    dx = np.zeros(nx)
+    for r in range(n_est):
+        for c in range(3):
+            K[r, c] = C[r, 0] * Si[0, c] + C[r, 1] * Si[1, c] + C[r, 2] * Si[2, c]
+        dx[r] = K[r, 0] * y[0] + K[r, 1] * y[1] + K[r, 2] * y[2]
+    _rotate_by(R, dx[0:3])
+    for i in range(nx - 3):
+        b[i] += dx[3 + i]
+
+
 @numba.njit(cache=True)
 def _apply(R, b, P, y, C, Sy, gate):
     """Kalman update given the innovation y, its covariance Sy and the state-innovation covariance C (9, 3):
@@ -446,14 +461,7 @@ def _apply(R, b, P, y, C, Sy, gate):
         return False, d2
     nx = P.shape[0]
     K = np.empty((nx, 3))
-    dx = np.zeros(nx)
-    for r in range(nx):
-        for c in range(3):
-            K[r, c] = C[r, 0] * Si[0, c] + C[r, 1] * Si[1, c] + C[r, 2] * Si[2, c]
-        dx[r] = K[r, 0] * y[0] + K[r, 1] * y[1] + K[r, 2] * y[2]
-    _rotate_by(R, dx[0:3])
-    for i in range(nx - 3):
-        b[i] += dx[3 + i]
+    _correct(R, b, C, Si, y, K, nx)
     for r in range(nx):
         for c in range(r, nx):
             v = P[r, c] - (K[r, 0] * C[c, 0] + K[r, 1] * C[c, 1] + K[r, 2] * C[c, 2])
@@ -475,14 +483,7 @@ def _apply_estimating(R, b, P, y, C, Sy, gate, n_est):
         return False, d2
     nx = P.shape[0]
     K = np.zeros((nx, 3))
-    dx = np.zeros(nx)
-    for r in range(n_est):
-        for c in range(3):
-            K[r, c] = C[r, 0] * Si[0, c] + C[r, 1] * Si[1, c] + C[r, 2] * Si[2, c]
-        dx[r] = K[r, 0] * y[0] + K[r, 1] * y[1] + K[r, 2] * y[2]
-    _rotate_by(R, dx[0:3])
-    for i in range(nx - 3):
-        b[i] += dx[3 + i]
+    _correct(R, b, C, Si, y, K, n_est)
     KS = np.empty((nx, 3))  # K Sy
     for r in range(nx):
         for c in range(3):

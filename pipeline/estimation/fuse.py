@@ -235,7 +235,7 @@ class GyroScale:
 SCALE_MIN_ROTATION_RAD = np.radians(1.0)  # pairs turning less say more about the bias than the scale
 SCALE_MAX = 0.03  # a consumer MEMS gyro's scale error is ~0.5 %; beyond 3 % the fit is not believed
 SCALE_MAX_SIGMA = 1e-3
-SCALE_PRIOR_SIGMA = 0.005  # a consumer MEMS gyro's scale-factor spread (as FilterConfig.flow_scale_error)
+SCALE_PRIOR_SIGMA = FilterConfig.flow_scale_error  # a consumer MEMS gyro's scale-factor spread (0.5 %)
 
 
 def gyro_scale_from_flow(t_ns: np.ndarray, gyro: np.ndarray, bias: np.ndarray, flow: dict | None) -> GyroScale | None:
