@@ -85,6 +85,9 @@ class FlowConfig:
     # Rotation and ground normal over keyframe baselines (pipeline.vision.keyframe); None: not measured.
     keyframe: KeyframeConfig | None = field(default_factory=KeyframeConfig)
     keyframe_gate_deg: float = 1.0  # keyframe rotations further than this from the gyro's are flagged
+    # Where the camera turns about its optical axis by more than this between frames [deg], the
+    # previous frame is turned by the gyro's prediction before tracking (KltTracker.step's warp).
+    warp_turn_deg: float = 0.25
 
 
 @dataclass
@@ -161,12 +164,23 @@ def _measuring_shift_s(model: CameraModel, cfg: FlowConfig) -> float:
     return model.timeshift_s if cfg.time_offset in ("auto", "camchain") else float(cfg.time_offset)
 
 
-def _tracked(tracker: KltTracker, img: np.ndarray, prev_mean: float | None, predict):
+def _tracked(tracker: KltTracker, img: np.ndarray, prev_mean: float | None, predict, warp=None):
     """One tracker step on ``img`` gain-matched to the previous frame's mean brightness (None: the
     first frame); (step, the matched image, img's mean)."""
     cur_mean = cv2.mean(img)[0]
     img_m = gain_matched(prev_mean, img, cur_mean) if prev_mean is not None else img
-    return tracker.step(img_m, predict), img_m, cur_mean
+    return tracker.step(img_m, predict, warp), img_m, cur_mean
+
+
+def turning_warp(model: CameraModel, prior_c: np.ndarray | None, predict, min_turn_rad: float) -> np.ndarray | None:
+    """The predicted image motion between two frames as a similarity (2, 3) where the camera turns
+    about its optical axis by more than ``min_turn_rad`` between them, else None."""
+    if prior_c is None or min_turn_rad <= 0 or abs(np.arctan2(prior_c[1, 0], prior_c[0, 0])) < min_turn_rad:
+        return None
+    w, h = 2.0 * model.K[0, 2] + 1.0, 2.0 * model.K[1, 2] + 1.0  # the principal point near the centre
+    grid = np.array([[x, y] for x in (0.2 * w, 0.5 * w, 0.8 * w) for y in (0.2 * h, 0.5 * h, 0.8 * h)])
+    A, _ = cv2.estimateAffinePartial2D(grid.astype(np.float32), predict(grid).astype(np.float32), method=cv2.LMEDS)
+    return A
 
 
 def measure_vignetting(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, gyro: GyroAttitude | None,
@@ -248,7 +262,8 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
             flat = flat_field(img.shape[:2], model.K, vignetting)
         if flat is not None:
             img = cv2.multiply(img, flat, dtype=cv2.CV_8U)
-        step, img_m, cur_mean = _tracked(tracker, img, prev_mean if prev_img is not None else None, predict)
+        warp = turning_warp(model, prior_c, predict, np.radians(cfg.warp_turn_deg)) if predict is not None else None
+        step, img_m, cur_mean = _tracked(tracker, img, prev_mean if prev_img is not None else None, predict, warp)
         if observing and step is not None and step.ids.size:
             moving_frames += _observe_brightness(obs, i, step, img_m)
             if moving_frames >= cfg.vignetting_frames:

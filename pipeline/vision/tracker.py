@@ -135,8 +135,10 @@ class KltTracker:
     def _cohorts(self) -> int:
         return max(self.config.max_age_frames // max(self.config.refresh_frames, 1), 1)
 
-    def step(self, img: np.ndarray, predict=None) -> TrackStep | None:
-        """Track into ``img``; ``predict(points) -> points`` gives starting positions (or None)."""
+    def step(self, img: np.ndarray, predict=None, warp: np.ndarray | None = None) -> TrackStep | None:
+        """Track into ``img``; ``predict(points) -> points`` gives starting positions (or None);
+        ``warp`` (2, 3): the predicted image motion as a similarity, that the previous frame is warped
+        by before Lucas-Kanade (or None)."""
         cfg = self.config
         self._frame += 1
         if self._img is None:
@@ -166,11 +168,21 @@ class KltTracker:
             self._img = img
             return TrackStep(np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2)), detected)
         prev = self._pts.reshape(-1, 1, 2)
+        src = self._img
+        if warp is not None and predict is not None:
+            # Lucas-Kanade's window only translates: where the image turns between frames (a yaw
+            # spin turns a downward camera's image about its centre) the window's texture turns
+            # within it, and the track slips back against the turn, a bias of one sign in every
+            # pair (the flow under-turned hover spins by 0.03-0.05 %). The previous frame turned
+            # by the gyro's prediction first leaves Lucas-Kanade the residual only.
+            src = cv2.warpAffine(self._img, warp, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR,
+                                 borderMode=cv2.BORDER_REPLICATE)
+            prev = (self._pts @ warp[:, :2].T.astype(np.float32) + warp[:, 2].astype(np.float32)).reshape(-1, 1, 2)
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.lk_iterations, cfg.lk_epsilon_px)
         win = (cfg.window, cfg.window)
         if predict is not None:
             guess = np.asarray(predict(self._pts), np.float32).reshape(-1, 1, 2)
-            cur, st, _ = cv2.calcOpticalFlowPyrLK(self._img, img, prev, guess.copy(), winSize=win, maxLevel=cfg.levels,
+            cur, st, _ = cv2.calcOpticalFlowPyrLK(src, img, prev, guess.copy(), winSize=win, maxLevel=cfg.levels,
                                                   criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
             levels = cfg.levels
         else:
@@ -181,7 +193,7 @@ class KltTracker:
         # It only has to say whether the track came back, not where to a tenth of a pixel: the small
         # window does that for a third of the large one's cost.
         bwin = (cfg.check_window, cfg.check_window)
-        back, st2, _ = cv2.calcOpticalFlowPyrLK(img, self._img, cur, prev.copy(), winSize=bwin, maxLevel=0,
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(img, src, cur, prev.copy(), winSize=bwin, maxLevel=0,
                                                 criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         fb = np.linalg.norm((back - prev).reshape(-1, 2), axis=1)
         h, w = img.shape[:2]

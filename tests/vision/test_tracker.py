@@ -8,6 +8,7 @@ import pytest
 from pipeline.sim.camera import R_BODY_CAM_DOWN, CameraMount, FrameRenderer, PinholeCamera, make_ground_texture
 from pipeline.so3 import matrix_to_rotvec, quat_from_rotvec, quat_to_matrix
 from pipeline.vision.rotation import rotation_from_flow
+from pipeline.vision.flow import CameraModel, FlowConfig, _predictor, turning_warp
 from pipeline.vision.tracker import KltTracker, TrackerConfig
 
 CAMERA = PinholeCamera(distortion=(-0.12, 0.05, 1e-4, -2e-4, 0.0))
@@ -77,3 +78,32 @@ def test_tracks_renewed_by_age_do_not_under_turn_after_a_climb(frames):
     kept = _yaw_sum_error_deg(poses, images, TrackerConfig(refresh_frames=0), first=60)
     assert abs(kept) > 0.25  # the effect this guards against (-0.36 deg here)
     assert abs(renewed) < 0.15 and abs(renewed) < 0.4 * abs(kept)
+
+
+def _yaw_sum_error_predicted_deg(poses, images, warp_turn_deg: float, first: int) -> float:
+    """As _yaw_sum_error_deg with the tracker given the true rotation as its prediction, the previous
+    frame turned by it first where it turns by more than ``warp_turn_deg`` (0: never)."""
+    model = CameraModel(CAMERA.K, CAMERA.dist, MOUNT.R_body_cam)
+    tracker = KltTracker(TrackerConfig())
+    R_bc = MOUNT.R_body_cam
+    err = 0.0
+    for k, img in enumerate(images):
+        true_c = R_bc.T @ (poses[k - 1][0].T @ poses[k][0]) @ R_bc if k else None
+        predict = _predictor(model, true_c) if k else None
+        warp = turning_warp(model, true_c, predict, np.radians(warp_turn_deg)) if k else None
+        step = tracker.step(img, predict, warp)
+        if step is None or k <= first:
+            continue
+        fr = rotation_from_flow(step.prev, step.cur, CAMERA.K, CAMERA.dist, true_c)
+        err += np.degrees(matrix_to_rotvec(R_bc @ fr.R_c0c1 @ R_bc.T)[2] - matrix_to_rotvec(poses[k - 1][0].T @ poses[k][0])[2])
+    return err
+
+
+def test_the_previous_frame_turned_by_the_prediction_keeps_a_spin_from_under_turning(frames):
+    poses, images = frames
+    # The hover turn (3 deg a frame): Lucas-Kanade's window only translates, so without the warp its
+    # turning texture makes the tracks slip back against the turn, pair after pair.
+    plain = _yaw_sum_error_predicted_deg(poses, images, 0.0, first=60)
+    warped = _yaw_sum_error_predicted_deg(poses, images, FlowConfig().warp_turn_deg, first=60)
+    assert plain < -0.05  # the under-turn this guards against (-0.10 deg over 360 deg here)
+    assert abs(warped) < 0.03 and abs(warped) < 0.3 * abs(plain)  # +0.009 deg
