@@ -103,12 +103,6 @@ class FilterConfig:
     # or turning moves it, gravity does not. 2 deg passes the vibration left in 0.1-s windows
     # (1-1.5 deg was tried: more consistent forward filter, fewer gravity updates, worse smoother).
     accel_change_gate_rad: float = np.radians(2.0)
-    # After a window that fails that test, gravity waits this long [s]: the test sees an acceleration
-    # begin and end, not its middle (a multirotor pitching over into forward flight keeps its specific
-    # force along body z while it tilts, 4 deg/s, which the 0.5-s baseline passes between failures).
-    # Nine dynamics flights and the demo, fused summed: 2.457 -> 2.402 deg (6 better, 4 worse; the
-    # demo's pitch-over 0.205 -> 0.189); 1 s and the first pass without the hold: 2.416.
-    accel_change_hold_s: float = 0.5
     # Innovation-based adaptation of the measurement noise (covariance matching, Mehra 1972): the
     # normalised innovation squared per degree of freedom, averaged exponentially with these weights
     # (~20 gravity updates = 2 s, ~50 flow pairs = 2.5 s), scales the nominal noise when above 1.
@@ -647,7 +641,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
          use_accel, use_flow, accel_sigma, accel_gate_g, accel_gate_rate, flow_gate, accel_every,
          flow_scale_error, flow_floor, recover_after, recover_bias, still, q_white, tilt_floor2,
          adapt_on, adapt_w_accel, adapt_w_flow, accel_gate, accel_change_gate, adapt_cap,
-         cam_t, cam_up, cam_cov, cam_floor2, cam_gate, cam_hold_ns, tilt_rate_gate, cam_n_est, change_hold_ns):
+         cam_t, cam_up, cam_cov, cam_floor2, cam_gate, cam_hold_ns, tilt_rate_gate, cam_n_est):
     n = t_ns.shape[0]
     # Every row is written below: np.empty spares a pass over ~400 bytes a sample (zeroing 100 MB of
     # covariances took a fifth of the filter's time).
@@ -698,7 +692,6 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
     ring_i = 0
     ring_n = 0
     cos_change_gate = np.cos(accel_change_gate)
-    last_change = t_ns[0] - change_hold_ns - 1  # the last window whose specific force moved in the world
     adapt_flow = np.array([1.0, 0.0, 0.0, 1.0])
     FT = np.zeros((3, 3))  # scratch for the flow update
     FJPJ = np.zeros((3, 3))
@@ -866,9 +859,6 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
                     WB[i] += fw_ring[r, i]
             nr = np.sqrt(WB[0] * WB[0] + WB[1] * WB[1] + WB[2] * WB[2])
             steady = ring_n >= fw_ring.shape[0] and (fw[0] * WB[0] + fw[1] * WB[1] + fw[2] * WB[2]) > cos_change_gate * nr
-            if ring_n >= fw_ring.shape[0] and not steady:
-                last_change = tb
-            steady = steady and tb - last_change > change_hold_ns
             for i in range(3):
                 fw_ring[ring_i, i] = fw[i]
             ring_i = (ring_i + 1) % fw_ring.shape[0]
@@ -1002,8 +992,7 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         np.ascontiguousarray(cam[0], dtype=np.int64), np.ascontiguousarray(cam[1], dtype=np.float64),
         np.ascontiguousarray(cam[2], dtype=np.float64), float(config.camera_tilt_floor_rad**2),
         float(config.camera_tilt_gate), int(config.camera_supersedes_gravity_s * 1e9),
-        bool(config.gate_tilt_rate_only), 6 if config.camera_tilt_considers_accel_bias else 9,
-        int(config.accel_change_hold_s * 1e9))
+        bool(config.gate_tilt_rate_only), 6 if config.camera_tilt_considers_accel_bias else 9)
     return FilterOutput(Rs, bs, Ps, int(fu), int(fr), int(au), int(zu), float(sa), float(sf), float(ma), float(mf),
                         int(cu), int(cr), upd, bas, P_at, P_last)
 
