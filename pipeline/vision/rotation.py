@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 
 from pipeline.so3 import rotvec_to_matrix as _exp
@@ -44,12 +45,6 @@ def _angles_from_normal(n: np.ndarray) -> np.ndarray:
     norm = np.linalg.norm(n)
     n = n / norm if norm > 0 else np.array([0.0, 0.0, 1.0])
     return np.array([np.arccos(np.clip(n[2], -1, 1)), np.arctan2(n[1], n[0])])
-
-
-def _project(R10: np.ndarray, u: np.ndarray, n: np.ndarray, x0: np.ndarray) -> np.ndarray:
-    H = R10 + np.outer(u, n)
-    p = x0 @ H.T
-    return p[:, :2] / p[:, 2:3]
 
 
 def rotation_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
@@ -98,74 +93,146 @@ def plane_jacobian(Rx: np.ndarray, q: np.ndarray, nx: np.ndarray, u: np.ndarray,
     return J
 
 
+@numba.njit(cache=True)
+def _exp3(v, out):
+    """Rodrigues: the rotation matrix of rotation vector v, into out."""
+    th = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    if th < 1e-12:
+        a, b = 1.0, 0.5
+    else:
+        a, b = np.sin(th) / th, (1.0 - np.cos(th)) / (th * th)
+    x, y, z = v[0], v[1], v[2]
+    out[0, 0] = 1.0 - b * (y * y + z * z)
+    out[0, 1] = -a * z + b * x * y
+    out[0, 2] = a * y + b * x * z
+    out[1, 0] = a * z + b * x * y
+    out[1, 1] = 1.0 - b * (x * x + z * z)
+    out[1, 2] = -a * x + b * y * z
+    out[2, 0] = -a * y + b * x * z
+    out[2, 1] = a * x + b * y * z
+    out[2, 2] = 1.0 - b * (x * x + y * y)
+
+
+@numba.njit(cache=True)
+def _planar_normal_equations(p, R10, u, ang, X0, x1, k, u_prior, u_w, n_prior, n_w, JTJ, JTr):
+    """J^T J and J^T r of refine_planar's residual at p (k parameters: rotation perturbed on the
+    left, u, the normal's angles), accumulated point by point without forming J; returns the pixel
+    residuals' sum of squares. u_w / n_w: the priors' weights (0: no prior)."""
+    R = np.empty((3, 3))
+    E = np.empty((3, 3))
+    _exp3(p[0:3], E)
+    for r in range(3):
+        for c in range(3):
+            R[r, c] = E[r, 0] * R10[0, c] + E[r, 1] * R10[1, c] + E[r, 2] * R10[2, c]
+    a0, a1 = ang[0] + (p[6] if k == 8 else 0.0), ang[1] + (p[7] if k == 8 else 0.0)
+    nn = np.array([np.sin(a0) * np.cos(a1), np.sin(a0) * np.sin(a1), np.cos(a0)])
+    dn = np.array([[np.cos(a0) * np.cos(a1), -np.sin(a0) * np.sin(a1)],
+                   [np.cos(a0) * np.sin(a1), np.sin(a0) * np.cos(a1)],
+                   [-np.sin(a0), 0.0]])
+    uu = np.array([u[0] + p[3], u[1] + p[4], u[2] + p[5]])
+    JTJ[:, :] = 0.0
+    JTr[:] = 0.0
+    row = np.empty(8)
+    rss = 0.0
+    for i in range(X0.shape[0]):
+        X = X0[i]
+        Rx0 = R[0, 0] * X[0] + R[0, 1] * X[1] + R[0, 2] * X[2]
+        Rx1 = R[1, 0] * X[0] + R[1, 1] * X[1] + R[1, 2] * X[2]
+        Rx2 = R[2, 0] * X[0] + R[2, 1] * X[1] + R[2, 2] * X[2]
+        nx = nn[0] * X[0] + nn[1] * X[1] + nn[2] * X[2]
+        q0, q1, q2 = Rx0 + nx * uu[0], Rx1 + nx * uu[1], Rx2 + nx * uu[2]
+        w = 1.0 / q2
+        d0 = dn[0, 0] * X[0] + dn[1, 0] * X[1] + dn[2, 0] * X[2]
+        d1 = dn[0, 1] * X[0] + dn[1, 1] * X[1] + dn[2, 1] * X[2]
+        for axis in range(2):
+            D0 = w if axis == 0 else 0.0
+            D1 = w if axis == 1 else 0.0
+            D2 = -(q0 if axis == 0 else q1) * w * w
+            res = (q0 if axis == 0 else q1) * w - x1[i, axis]
+            rss += res * res
+            # d q = dtheta x (R x0): d proj / d dtheta = (R x0) x D
+            row[0] = Rx1 * D2 - Rx2 * D1
+            row[1] = Rx2 * D0 - Rx0 * D2
+            row[2] = Rx0 * D1 - Rx1 * D0
+            if k > 3:
+                row[3], row[4], row[5] = D0 * nx, D1 * nx, D2 * nx
+            if k == 8:
+                Du = D0 * uu[0] + D1 * uu[1] + D2 * uu[2]
+                row[6], row[7] = Du * d0, Du * d1
+            for a in range(k):
+                JTr[a] += row[a] * res
+                for b in range(a + 1):
+                    JTJ[a, b] += row[a] * row[b]
+    if u_w > 0.0 and k > 3:
+        for j in range(3):
+            res = (uu[j] - u_prior[j]) * u_w
+            JTr[3 + j] += u_w * res
+            JTJ[3 + j, 3 + j] += u_w * u_w
+    if n_w > 0.0 and k == 8:
+        for j in range(3):
+            res = (nn[j] - n_prior[j]) * n_w
+            for a in range(2):
+                JTr[6 + a] += dn[j, a] * n_w * res
+                for b in range(a + 1):
+                    JTJ[6 + a, 6 + b] += dn[j, a] * dn[j, b] * n_w * n_w
+    for a in range(k):
+        for b in range(a):
+            JTJ[b, a] = JTJ[a, b]
+    return rss
+
+
+@numba.njit(cache=True)
+def _planar_gauss_newton(R10, u, ang, X0, x1, k, iterations, u_prior, u_w, n_prior, n_w):
+    """refine_planar's iterations: (p (8,), J^T J at the last linearisation (k, k), the pixel
+    residuals' sum of squares at the final p)."""
+    p = np.zeros(8)
+    JTJ = np.zeros((k, k))
+    JTr = np.zeros(k)
+    A = np.empty((k, k))
+    for _ in range(iterations):
+        _planar_normal_equations(p, R10, u, ang, X0, x1, k, u_prior, u_w, n_prior, n_w, JTJ, JTr)
+        tr = 0.0
+        for a in range(k):
+            tr += JTJ[a, a]
+        A[:, :] = JTJ
+        for a in range(k):
+            A[a, a] += 1e-12 * tr / k
+        step = np.linalg.lstsq(A, -JTr, -1.0)[0]
+        for a in range(k):
+            p[a] += step[a]
+        if np.sqrt(step[0] ** 2 + step[1] ** 2 + step[2] ** 2) < 1e-10:
+            break
+    J2 = np.empty((k, k))
+    r2 = np.empty(k)
+    rss = _planar_normal_equations(p, R10, u, ang, X0, x1, k, u_prior, u_w, n_prior, n_w, J2, r2)
+    return p, JTJ, rss
+
+
 def refine_planar(R10: np.ndarray, u: np.ndarray, n: np.ndarray, x0: np.ndarray, x1: np.ndarray,
                   iterations: int = 1, u_prior: tuple[np.ndarray, float] | None = None,
                   pixel_sigma: float = 1e-4, n_prior: tuple[np.ndarray, float] | None = None,
                   rotation_only: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
     """Gauss-Newton on (dtheta, u = t/d, normal angles); returns R10, u, n, rotation covariance, rms.
 
-    With (almost) no translation the plane's normal is unobservable: then only (dtheta, u) are refined.
-    """
+    The residuals are the projections of q = exp(dtheta) R10 x0 + (n . x0) (u + du) against x1, with
+    an analytic Jacobian (the rotation perturbed on the left, as the update applies it; see
+    plane_jacobian). With (almost) no translation the plane's normal is unobservable: then only
+    (dtheta, u) are refined. ``u_prior`` (u, sigma): smooth motion, t/d changes little between
+    consecutive frame pairs; as extra residuals scaled to the pixel noise it separates rotation from
+    translation, which a single planar view confuses (a small tilt and a small shift move the image
+    alike). ``n_prior`` (n, sigma): the ground's normal in the camera frame; with a short baseline
+    the homography barely determines it, and every degree of error in it leaks into the rotation.
+    The iterations run in numba (_planar_gauss_newton): in numpy their small-array calls were a
+    seventh of the flow's time."""
     ang = _angles_from_normal(n)
     k = planar_parameters(u, rotation_only)
-
-    def residual(p):
-        nn = _normal_from_angles(ang + p[6:8]) if k == 8 else _normal_from_angles(ang)
-        r = (_project(_exp(p[:3]) @ R10, u + p[3:6], nn, x0) - x1).ravel()
-        extra = []
-        if u_prior is not None and k > 3:
-            # Smooth motion: t/d changes little between consecutive frame pairs. As extra residuals
-            # scaled to the pixel noise, this separates rotation from translation, which a single
-            # planar view confuses (a small tilt and a small shift move the image alike).
-            extra.append((u + p[3:6] - u_prior[0]) * (pixel_sigma / u_prior[1]))
-        if n_prior is not None and k == 8:
-            # The ground's normal in the camera frame: with a short baseline the homography barely
-            # determines it, and every degree of error in it leaks into the rotation.
-            extra.append((nn - n_prior[0]) * (pixel_sigma / n_prior[1]))
-        return np.concatenate([r, *extra]) if extra else r
-
-    def jacobian(p):
-        """d residual / d p at p, analytic (the rotation perturbed on the left, as the update applies
-        it): a numerical Jacobian cost k + 1 residual evaluations a pair, a fifth of the flow's time."""
-        R = _exp(p[:3]) @ R10
-        uu = u + p[3:6]
-        a = ang + p[6:8] if k == 8 else ang
-        nn = _normal_from_angles(a)
-        Rx = x0 @ R.T
-        nx = x0 @ nn
-        q = Rx + np.outer(nx, uu)
-        dn = None
-        if k == 8:
-            dn = np.array([[np.cos(a[0]) * np.cos(a[1]), -np.sin(a[0]) * np.sin(a[1])],
-                           [np.cos(a[0]) * np.sin(a[1]), np.sin(a[0]) * np.cos(a[1])],
-                           [-np.sin(a[0]), 0.0]])
-        Jp = plane_jacobian(Rx, q, nx, uu, x0 @ dn if k == 8 else None, k)
-        extra = []
-        if u_prior is not None and k > 3:
-            E = np.zeros((3, k))
-            E[:, 3:6] = np.eye(3) * (pixel_sigma / u_prior[1])
-            extra.append(E)
-        if n_prior is not None and k == 8:
-            E = np.zeros((3, k))
-            E[:, 6:8] = dn * (pixel_sigma / n_prior[1])
-            extra.append(E)
-        return np.vstack([Jp, *extra]) if extra else Jp
-
-    p = np.zeros(8)
-    J = None
-    for _ in range(iterations):
-        r0 = residual(p)
-        J = jacobian(p)
-        JTJ = J.T @ J
-        step = np.linalg.lstsq(JTJ + 1e-12 * np.trace(JTJ) / k * np.eye(k), -J.T @ r0, rcond=None)[0]
-        p[:k] = p[:k] + step
-        if np.linalg.norm(step[:3]) < 1e-10:
-            break
-    r = residual(p)
-    r_pix = r[: 2 * x0.shape[0]]
-    dof = max(r_pix.size - k, 1)
-    s2 = float(r_pix @ r_pix) / dof
-    cov_full = np.linalg.pinv(J.T @ J) * s2
+    up, uw = (np.zeros(3), 0.0) if u_prior is None else (np.asarray(u_prior[0], float), pixel_sigma / u_prior[1])
+    npr, nw = (np.zeros(3), 0.0) if n_prior is None else (np.asarray(n_prior[0], float), pixel_sigma / n_prior[1])
+    p, JTJ, rss = _planar_gauss_newton(np.ascontiguousarray(R10, float), np.asarray(u, float), ang,
+                                       np.ascontiguousarray(x0, float), np.ascontiguousarray(x1, float), k,
+                                       iterations, up, uw, npr, nw)
+    s2 = rss / max(2 * x0.shape[0] - k, 1)
+    cov_full = np.linalg.pinv(JTJ) * s2
     R_new = _exp(p[:3]) @ R10
     # The perturbation is on the left of R10 (R10 = R_c1c0); the caller wants the covariance of
     # R_c0c1 = R10^T, whose right perturbation is -R10^T dtheta: same covariance rotated by R10^T.
@@ -272,3 +339,4 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
                 cov = np.eye(3) * (1.0 / f) ** 2 / max(ok, 1)
                 rms = float("nan")
     return FlowRotation(R10.T, cov, n, int(inl.sum()), float(rms * f), method, u if method == "homography" else None)
+

@@ -128,3 +128,42 @@ def test_the_written_out_quaternion_matrix_is_scipys():
         assert np.allclose(unit_quat_to_matrix(qi), quat_to_matrix(qi / np.linalg.norm(qi)), atol=1e-14)
     # A quarter turn about z takes x to y.
     assert np.allclose(unit_quat_to_matrix(np.array([np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)])) @ [1, 0, 0], [0, 1, 0])
+
+
+@pytest.mark.parametrize("k", [3, 6, 8])
+def test_the_planar_fits_normal_equations_are_a_numerical_jacobians(k):
+    """refine_planar's numba kernel accumulates J^T J and J^T r point by point from the analytic
+    Jacobian; here against central differences of the residual written out in numpy, priors included."""
+    from pipeline.so3 import rotvec_to_matrix
+    from pipeline.vision.rotation import _normal_from_angles, _planar_normal_equations
+
+    rng = np.random.default_rng(k)
+    R10 = rotvec_to_matrix(rng.normal(0, 0.02, 3))
+    u, ang = rng.normal(0, 0.01, 3), np.array([0.05, 0.7])
+    X0 = np.column_stack([rng.uniform(-0.7, 0.7, (60, 2)), np.ones(60)])
+    x1 = rng.uniform(-0.7, 0.7, (60, 2))
+    u_prior, u_w, n_prior, n_w = u + 0.002, 3.0, np.array([0.0, 0.0, 1.0]), 0.5
+
+    def residual(p):
+        nn = _normal_from_angles(ang + (p[6:8] if k == 8 else 0.0))
+        q = X0 @ (rotvec_to_matrix(p[:3]) @ R10).T + np.outer(X0 @ nn, u + p[3:6])
+        r = [(q[:, :2] / q[:, 2:3] - x1).ravel()]
+        if k > 3:
+            r.append((u + p[3:6] - u_prior) * u_w)
+        if k == 8:
+            r.append((nn - n_prior) * n_w)
+        return np.concatenate(r)
+
+    p0 = np.zeros(8)
+    p0[3:k] = rng.normal(0, 1e-3, k - 3)  # the rotation at zero: there its left increment is exp's
+    J = np.empty((residual(p0).size, k))
+    for j in range(k):
+        e = np.zeros(8)
+        e[j] = 1e-6
+        J[:, j] = (residual(p0 + e) - residual(p0 - e)) / 2e-6
+    JTJ, JTr = np.zeros((k, k)), np.zeros(k)
+    rss = _planar_normal_equations(p0, R10, u, ang, X0, x1, k, u_prior, u_w, n_prior, n_w, JTJ, JTr)
+    r = residual(p0)
+    assert rss == pytest.approx(float(r[:120] @ r[:120]), rel=1e-12)
+    np.testing.assert_allclose(JTJ, J.T @ J, rtol=1e-6, atol=1e-8 * np.abs(J.T @ J).max())
+    np.testing.assert_allclose(JTr, J.T @ r, rtol=1e-6, atol=1e-8 * np.abs(J.T @ r).max())
