@@ -114,10 +114,11 @@ def _exp3(v, out):
 
 
 @numba.njit(cache=True)
-def _planar_normal_equations(p, R10, u, ang, X0, x1, k, u_prior, u_w, n_prior, n_w, JTJ, JTr):
+def _planar_normal_equations(p, R10, u, ang, X0, x1, k, u_prior, u_w, n_prior, n_w, JTJ, JTr, jacobian=True):
     """J^T J and J^T r of refine_planar's residual at p (k parameters: rotation perturbed on the
     left, u, the normal's angles), accumulated point by point without forming J; returns the pixel
-    residuals' sum of squares. u_w / n_w: the priors' weights (0: no prior)."""
+    residuals' sum of squares (alone, JTJ and JTr untouched, when not ``jacobian``). u_w / n_w: the
+    priors' weights (0: no prior)."""
     R = np.empty((3, 3))
     E = np.empty((3, 3))
     _exp3(p[0:3], E)
@@ -130,8 +131,9 @@ def _planar_normal_equations(p, R10, u, ang, X0, x1, k, u_prior, u_w, n_prior, n
                    [np.cos(a0) * np.sin(a1), np.sin(a0) * np.cos(a1)],
                    [-np.sin(a0), 0.0]])
     uu = np.array([u[0] + p[3], u[1] + p[4], u[2] + p[5]])
-    JTJ[:, :] = 0.0
-    JTr[:] = 0.0
+    if jacobian:
+        JTJ[:, :] = 0.0
+        JTr[:] = 0.0
     row = np.empty(8)
     rss = 0.0
     for i in range(X0.shape[0]):
@@ -150,6 +152,8 @@ def _planar_normal_equations(p, R10, u, ang, X0, x1, k, u_prior, u_w, n_prior, n
             D2 = -(q0 if axis == 0 else q1) * w * w
             res = (q0 if axis == 0 else q1) * w - x1[i, axis]
             rss += res * res
+            if not jacobian:
+                continue
             # d q = dtheta x (R x0): d proj / d dtheta = (R x0) x D
             row[0] = Rx1 * D2 - Rx2 * D1
             row[1] = Rx2 * D0 - Rx0 * D2
@@ -163,6 +167,8 @@ def _planar_normal_equations(p, R10, u, ang, X0, x1, k, u_prior, u_w, n_prior, n
                 JTr[a] += row[a] * res
                 for b in range(a + 1):
                     JTJ[a, b] += row[a] * row[b]
+    if not jacobian:
+        return rss
     if u_w > 0.0 and k > 3:
         for j in range(3):
             res = (uu[j] - u_prior[j]) * u_w
@@ -202,9 +208,7 @@ def _planar_gauss_newton(R10, u, ang, X0, x1, k, iterations, u_prior, u_w, n_pri
             p[a] += step[a]
         if np.sqrt(step[0] ** 2 + step[1] ** 2 + step[2] ** 2) < 1e-10:
             break
-    J2 = np.empty((k, k))
-    r2 = np.empty(k)
-    rss = _planar_normal_equations(p, R10, u, ang, X0, x1, k, u_prior, u_w, n_prior, n_w, J2, r2)
+    rss = _planar_normal_equations(p, R10, u, ang, X0, x1, k, u_prior, u_w, n_prior, n_w, A, JTr, False)
     return p, JTJ, rss
 
 
