@@ -17,6 +17,16 @@ from concurrent.futures import Executor, ProcessPoolExecutor
 from pipeline.errors import ConfigError
 
 
+def usable_cpus() -> int:
+    """The cores this process may run on: its CPU affinity where the OS has one (``taskset``, a
+    container's cpuset), which ``os.cpu_count()`` ignores; so a job pinned to one core starts one
+    worker, not one per core of the machine."""
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except AttributeError:  # macOS, Windows
+        return os.cpu_count() or 1
+
+
 def describe(spec: str | None) -> str:
     spec = spec or os.environ.get("DASK_SCHEDULER_ADDRESS")
     if not spec or spec == "local":
@@ -28,7 +38,7 @@ def describe(spec: str | None) -> str:
 def executor(spec: str | None = None, workers: int | None = None) -> Iterator[Executor]:
     spec = spec or os.environ.get("DASK_SCHEDULER_ADDRESS") or "local"
     if spec == "local":
-        with ProcessPoolExecutor(max_workers=workers or os.cpu_count() or 1,
+        with ProcessPoolExecutor(max_workers=workers or usable_cpus(),
                                  mp_context=multiprocessing.get_context("spawn")) as pool:
             yield pool
         return
@@ -40,7 +50,7 @@ def executor(spec: str | None = None, workers: int | None = None) -> Iterator[Ex
         import logging
 
         # A failed flight is reported by the caller in one line; the workers' own tracebacks are noise.
-        cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
+        cluster = LocalCluster(n_workers=workers or usable_cpus(), threads_per_worker=1, processes=True,
                                dashboard_address=None, silence_logs=logging.CRITICAL)
         client = Client(cluster)
     else:

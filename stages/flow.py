@@ -5,7 +5,6 @@
 
 from __future__ import annotations
 
-import os
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -16,6 +15,7 @@ import yaml
 
 from pipeline.calib.static_segments import static_segments
 from pipeline.errors import FlightfuseError
+from pipeline.executor import usable_cpus
 from pipeline.report.flow_plot import plot_flow_quality
 from pipeline.tables import atomic_path, write_table
 from pipeline.vision.decode import to_gray
@@ -129,7 +129,7 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
     # The spans are fixed by the frame count, never by the machine: the same log gives the same
     # flow.parquet on 2 cores and on 64 (only the number of threads working through them differs).
     n_spans = max(1, int(np.ceil((n_frames - 1) / SPAN_FRAMES)))
-    workers = min(workers or os.cpu_count() or 1, n_spans)
+    workers = min(workers or usable_cpus(), n_spans)
     # The vignetting once for the flight, over its first moving frames (tracking only: ~2 % of the
     # stage), so that every span is flattened from its first frame.
     vignetting = measure_vignetting(iter_frames(frames_path, []), model, gyro, cfg)

@@ -14,7 +14,10 @@ def plot_flow_quality(df, path, title: str = "") -> None:
 
     t = (df["t1_ns"].to_numpy() - df["t0_ns"].iloc[0]) * 1e-9
     ok = df["ok"].to_numpy()
-    fig, ax = plt.subplots(4, 1, figsize=(12, 9), sharex=True, constrained_layout=True)
+    # Fixed margins, as the Allan plot's: the constrained layout was a third of this plot's 2.5 s
+    # (a tight bbox of every log axis's tick labels), paid by every `flightfuse flow`.
+    fig, ax = plt.subplots(4, 1, figsize=(12, 9), sharex=True)
+    fig.subplots_adjust(left=0.07, right=0.99, bottom=0.06, top=0.95, hspace=0.12)
     ax[0].plot(t, df["tracks"], lw=0.8, label="tracks")
     ax[0].plot(t, df["inliers"], lw=0.8, label="inliers")
     ax[0].set_ylabel("count")
