@@ -262,7 +262,7 @@ def measure_pairs(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, 
             flat = flat_field(img.shape[:2], model.K, vignetting)
         if flat is not None:
             img = cv2.multiply(img, flat, dtype=cv2.CV_8U)
-        warp = turning_warp(model, prior_c, predict, np.radians(cfg.warp_turn_deg)) if predict is not None else None
+        warp = turning_warp(model, prior_c, predict, np.radians(cfg.warp_turn_deg))
         step, img_m, cur_mean = _tracked(tracker, img, prev_mean if prev_img is not None else None, predict, warp)
         if observing and step is not None and step.ids.size:
             moving_frames += _observe_brightness(obs, i, step, img_m)

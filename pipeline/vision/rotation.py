@@ -77,7 +77,8 @@ def plane_jacobian(Rx: np.ndarray, q: np.ndarray, nx: np.ndarray, u: np.ndarray,
     """Jacobian (2m, k) of the projections q[:, :2] / q[:, 2] of q = R x0 + (n . x0) u, rows x, y
     interleaved, with respect to a left rotation perturbation (3), u (3, when k > 3) and the normal's
     two coordinates (when k == 8), given Rx = R x0, nx = n . x0 and dnx (m, 2), the normal's two
-    directions dotted with x0: refine_planar's angles and the keyframe fit's tangent plane alike."""
+    directions dotted with x0: the keyframe fit's tangent plane (refine_planar's numba kernel,
+    _planar_normal_equations, writes the same rows out point by point for its angles)."""
     w = 1.0 / q[:, 2]
     zero = np.zeros_like(w)
     J = np.empty((2 * q.shape[0], k))
@@ -94,34 +95,13 @@ def plane_jacobian(Rx: np.ndarray, q: np.ndarray, nx: np.ndarray, u: np.ndarray,
 
 
 @numba.njit(cache=True)
-def _exp3(v, out):
-    """Rodrigues: the rotation matrix of rotation vector v, into out."""
-    th = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-    if th < 1e-12:
-        a, b = 1.0, 0.5
-    else:
-        a, b = np.sin(th) / th, (1.0 - np.cos(th)) / (th * th)
-    x, y, z = v[0], v[1], v[2]
-    out[0, 0] = 1.0 - b * (y * y + z * z)
-    out[0, 1] = -a * z + b * x * y
-    out[0, 2] = a * y + b * x * z
-    out[1, 0] = a * z + b * x * y
-    out[1, 1] = 1.0 - b * (x * x + z * z)
-    out[1, 2] = -a * x + b * y * z
-    out[2, 0] = -a * y + b * x * z
-    out[2, 1] = a * x + b * y * z
-    out[2, 2] = 1.0 - b * (x * x + y * y)
-
-
-@numba.njit(cache=True)
 def _planar_normal_equations(p, R10, u, ang, X0, x1, k, u_prior, u_w, n_prior, n_w, JTJ, JTr, jacobian=True):
     """J^T J and J^T r of refine_planar's residual at p (k parameters: rotation perturbed on the
     left, u, the normal's angles), accumulated point by point without forming J; returns the pixel
     residuals' sum of squares (alone, JTJ and JTr untouched, when not ``jacobian``). u_w / n_w: the
     priors' weights (0: no prior)."""
     R = np.empty((3, 3))
-    E = np.empty((3, 3))
-    _exp3(p[0:3], E)
+    E = _exp(p[0:3])
     for r in range(3):
         for c in range(3):
             R[r, c] = E[r, 0] * R10[0, c] + E[r, 1] * R10[1, c] + E[r, 2] * R10[2, c]
