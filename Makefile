@@ -25,8 +25,10 @@ demo: install
 	@echo "report: data/report/index.html (per flight: data/report/flight/report.html); metrics: data/metrics.json"
 	@echo "IMU calibration: data/calib/ (allan.png, imu_noise.yaml, kalibr_imu.yaml); logs and truth: $(SAMPLE)/"
 
+# Two pytest workers (one per core of the CI machine), a test file per worker: a file's fixtures
+# (a simulated flight and its flow) are made once, and the workers' long files overlap.
 test: install
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 bench: install
 	$(BIN)/python benchmarks/run_all.py

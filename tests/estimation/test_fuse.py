@@ -117,13 +117,14 @@ def test_the_same_flight_from_its_calibration_log_its_kalibr_yaml_and_its_own_st
 
 
 def test_flow_does_not_depend_on_the_number_of_threads(fused, tmp_path):
-    """Spans of the frame sequence are fixed by the frame count, so 1 or 3 threads give the same file."""
+    """Spans of the frame sequence are fixed by the frame count, so any number of threads gives the same file."""
     import pandas as pd
 
-    flight, _ = fused
-    run_flow(flight, workers=1, out_dir=tmp_path / "one")
-    run_flow(flight, workers=3, out_dir=tmp_path / "three")
-    a, b = (pd.read_parquet(tmp_path / d / "flow.parquet") for d in ("one", "three"))
+    from pipeline.executor import usable_cpus
+
+    flight, _ = fused  # its flow ran on one thread per CPU of this machine; rerun on another count
+    run_flow(flight, workers=1 if usable_cpus() > 1 else 2, out_dir=tmp_path / "other")
+    a, b = (pd.read_parquet(d / "flow.parquet") for d in (flight, tmp_path / "other"))
     assert len(a) > 1200  # more than one span
     pd.testing.assert_frame_equal(a, b)
 

@@ -37,8 +37,10 @@ def ran(res: subprocess.CompletedProcess) -> set[str]:
 @pytest.fixture(scope="module")
 def repo(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("dvcrepo")
-    for name in ("pipeline", "stages"):
-        shutil.copytree(REPO / name, root / name, ignore=shutil.ignore_patterns("__pycache__"))
+    # The library is linked, not copied: numba keys its on-disk cache by the source file's path, so a
+    # copy would compile every kernel again in each stage's process (two minutes of the test's three).
+    (root / "pipeline").symlink_to(REPO / "pipeline", target_is_directory=True)
+    shutil.copytree(REPO / "stages", root / "stages", ignore=shutil.ignore_patterns("__pycache__"))
     for name in ("dvc.yaml", ".dvcignore", ".gitignore"):
         shutil.copy(REPO / name, root / name)
     (root / ".dvc").mkdir()
