@@ -11,7 +11,14 @@ from __future__ import annotations
 
 import numba
 import numpy as np
-from scipy.spatial.transform import Rotation
+
+
+def _scipy_rotation():
+    """scipy's ``Rotation``, imported on first use: scipy.spatial costs ~0.4 s to import, and the
+    readers (``flightfuse ingest``, ``inspect``) use only this module's products."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation
 
 
 def quat_normalize(q: np.ndarray) -> np.ndarray:
@@ -47,14 +54,14 @@ def quat_conjugate(q: np.ndarray) -> np.ndarray:
 def quat_from_matrix(R: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) to quaternions (..., 4), w >= 0."""
     R = np.asarray(R, dtype=np.float64)
-    q = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat(scalar_first=True)
+    q = _scipy_rotation().from_matrix(R.reshape(-1, 3, 3)).as_quat(scalar_first=True)
     return quat_normalize(q.reshape(R.shape[:-2] + (4,)))
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """Quaternions (..., 4) to rotation matrices (..., 3, 3)."""
     q = np.asarray(q, dtype=np.float64)
-    R = Rotation.from_quat(q.reshape(-1, 4), scalar_first=True).as_matrix()
+    R = _scipy_rotation().from_quat(q.reshape(-1, 4), scalar_first=True).as_matrix()
     return R.reshape(q.shape[:-1] + (3, 3))
 
 
@@ -71,21 +78,21 @@ def unit_quat_to_matrix(q: np.ndarray) -> np.ndarray:
 def quat_from_rotvec(v: np.ndarray) -> np.ndarray:
     """Exponential map: rotation vectors (..., 3) [rad] to quaternions (..., 4)."""
     v = np.asarray(v, dtype=np.float64)
-    q = Rotation.from_rotvec(v.reshape(-1, 3)).as_quat(scalar_first=True)
+    q = _scipy_rotation().from_rotvec(v.reshape(-1, 3)).as_quat(scalar_first=True)
     return q.reshape(v.shape[:-1] + (4,))
 
 
 def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
     """Logarithm map: quaternions (..., 4) to rotation vectors (..., 3) [rad], angle in [0, pi]."""
     q = np.asarray(q, dtype=np.float64)
-    v = Rotation.from_quat(q.reshape(-1, 4), scalar_first=True).as_rotvec()
+    v = _scipy_rotation().from_quat(q.reshape(-1, 4), scalar_first=True).as_rotvec()
     return v.reshape(q.shape[:-1] + (3,))
 
 
 def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) to rotation vectors (..., 3)."""
     R = np.asarray(R, dtype=np.float64)
-    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(R.shape[:-2] + (3,))
+    return _scipy_rotation().from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(R.shape[:-2] + (3,))
 
 
 def quat_angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -97,7 +104,7 @@ def quat_angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def quat_to_euler_zyx(q: np.ndarray) -> np.ndarray:
     """Roll, pitch, yaw [rad] (intrinsic z-y'-x'': yaw about world up, then pitch, then roll)."""
     q = np.asarray(q, dtype=np.float64)
-    eul = Rotation.from_quat(q.reshape(-1, 4), scalar_first=True).as_euler("ZYX")
+    eul = _scipy_rotation().from_quat(q.reshape(-1, 4), scalar_first=True).as_euler("ZYX")
     return eul[:, ::-1].reshape(q.shape[:-1] + (3,))
 
 
