@@ -27,7 +27,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import detrend
 
 #: The band searched for the noise floor, as fractions of the sampling rate (20-80 Hz at 200 Hz): above
 #: a vehicle's own motion, below the anti-aliasing roll-off near Nyquist.
@@ -70,6 +69,10 @@ def gyro_white_in_motion(t_ns: np.ndarray, gyro: np.ndarray, moving: np.ndarray)
         frames[i:i + k] = gyro[a:a + k * nper].reshape(k, nper, 3)
         i += k
     win = np.hanning(nper)
+    # scipy.signal takes ~1 s to import (it pulls in scipy.stats): imported here, not by every
+    # process that imports the estimators (the flow stage uses only their AHRS).
+    from scipy.signal import detrend
+
     x = detrend(frames, axis=1, type="linear") * win[None, :, None]
     spec = np.abs(np.fft.rfft(x, axis=1)) ** 2 * (2.0 / (fs * float(win @ win)))  # one-sided PSD per frame
     freq = np.fft.rfftfreq(nper, 1.0 / fs)

@@ -7,7 +7,6 @@ import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.ndimage import uniform_filter1d
 from scipy.spatial.transform import Rotation
 
 from pipeline.calib.static_segments import static_segments
@@ -462,6 +461,8 @@ ALIGN_OFFSET_STEP_S = 0.00025
 
 
 def _high_pass(w: np.ndarray, win: int) -> np.ndarray:
+    from scipy.ndimage import uniform_filter1d  # ~0.4 s to import: only the truth alignment needs it
+
     return w - uniform_filter1d(w, win, axis=0, mode="nearest")
 
 

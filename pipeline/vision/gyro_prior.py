@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -33,12 +34,7 @@ class GyroAttitude:
 
     def at(self, t_ns: np.ndarray) -> np.ndarray:
         """Quaternions (n, 4) at the given times (clamped to the record)."""
-        t = np.clip(np.asarray(t_ns, dtype=np.int64), self.t_ns[0], self.t_ns[-1])
-        i = np.clip(np.searchsorted(self.t_ns, t, side="right") - 1, 0, self.t_ns.size - 2)
-        span = (self.t_ns[i + 1] - self.t_ns[i]).astype(np.float64)
-        w = np.where(span > 0, (t - self.t_ns[i]) / np.where(span > 0, span, 1.0), 0.0)[:, None]
-        q = (1.0 - w) * self.q[i] + w * self.q[i + 1]
-        return q / np.linalg.norm(q, axis=1, keepdims=True)
+        return _interpolate(self.t_ns, self.q, np.asarray(t_ns, dtype=np.int64).reshape(-1))
 
     def relative(self, t0_ns: np.ndarray, t1_ns: np.ndarray) -> np.ndarray:
         """Rotation vectors of R_b0b1 (body at t1 relative to body at t0), (n, 3) [rad]."""
@@ -49,6 +45,27 @@ class GyroAttitude:
         three through a rotation vector)."""
         q0, q1 = self.at(np.array([t0_ns, t1_ns]))  # one lookup for both times
         return unit_quat_to_matrix(quat_multiply(quat_conjugate(q0), q1))
+
+
+@numba.njit(cache=True)
+def _interpolate(t_ref: np.ndarray, q_ref: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Linear interpolation of ``q_ref`` at times ``t`` (clamped to ``t_ref``), renormalised. A loop
+    in numba: the flow asks for two instants per frame, where a dozen numpy calls cost ~150 us."""
+    n = t_ref.size
+    out = np.empty((t.size, 4))
+    for k in range(t.size):
+        tk = min(max(t[k], t_ref[0]), t_ref[n - 1])
+        i = min(max(np.searchsorted(t_ref, tk, side="right") - 1, 0), n - 2)
+        span = float(t_ref[i + 1] - t_ref[i])
+        w = float(tk - t_ref[i]) / span if span > 0 else 0.0
+        norm = 0.0
+        for j in range(4):
+            out[k, j] = (1.0 - w) * q_ref[i, j] + w * q_ref[i + 1, j]
+            norm += out[k, j] * out[k, j]
+        norm = np.sqrt(norm)
+        for j in range(4):
+            out[k, j] /= norm
+    return out
 
 
 def static_bias(t_ns: np.ndarray, gyro: np.ndarray, seconds: float = 2.0) -> np.ndarray:
