@@ -53,6 +53,13 @@ class TrackerConfig:
     # tracks renewed): 0.5-1 s, with somewhat fewer ground normals (115-206 a flight, 146-242 before).
     max_age_frames: int = 30
     refresh_frames: int = 10
+    # With the gyro's prediction, the previous pair's residual image motion (the camera's translation,
+    # which the gyro cannot see) is added to the next guess: the guess is then good to the change of
+    # velocity in one frame, and Lucas-Kanade runs on the base level alone (no pyramid: a third of
+    # its cost). Where more than retrack_lost_share of the tracks fail that way, the frame is tracked
+    # again with the pyramid (levels).
+    carry_translation: bool = True
+    retrack_lost_share: float = 0.2
 
 
 @dataclass
@@ -76,6 +83,9 @@ class KltTracker:
     _cooldown: int = 0
     _frame: int = 0  # frames given to step
     _renewal: int = 0  # renewals so far
+    # The last step's good tracks: ids (ascending), positions and residuals to the gyro's prediction
+    # (px); None: no predicted step before.
+    _residual: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def _detect(self, img: np.ndarray) -> int:
         """Add corners of ``img`` away from the live tracks, to the newest cohort."""
@@ -165,7 +175,7 @@ class KltTracker:
                 # costly half of tracking, so do not retry on every frame.
                 self._cooldown = cfg.retry_frames
         if self._pts.shape[0] == 0:
-            self._img = img
+            self._img, self._residual = img, None
             return TrackStep(np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2)), detected)
         prev = self._pts.reshape(-1, 1, 2)
         src = self._img
@@ -178,16 +188,52 @@ class KltTracker:
             src = cv2.warpAffine(self._img, warp, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR,
                                  borderMode=cv2.BORDER_REPLICATE)
             prev = (self._pts @ warp[:, :2].T.astype(np.float32) + warp[:, 2].astype(np.float32)).reshape(-1, 1, 2)
+        guess = None
+        if predict is not None:
+            rotated = np.asarray(predict(self._pts), np.float32).reshape(-1, 2)  # the gyro's part
+            carried = cfg.carry_translation and self._residual is not None
+            guess = (rotated + self._carried(self._ids, self._pts) if carried else rotated).reshape(-1, 1, 2)
+            c, good = self._track(src, img, prev, guess, 0 if carried else cfg.levels)
+            if carried and good.mean() < 1.0 - cfg.retrack_lost_share:
+                c, good = self._track(src, img, prev, guess, cfg.levels)
+            self._residual = (self._ids[good], c[good], c[good] - rotated[good]) if good.sum() >= 10 else None
+        else:
+            c, good = self._track(src, img, prev, None, cfg.levels_unpredicted)
+            self._residual = None
+        out = TrackStep(self._ids[good], self._pts[good].astype(np.float64), c[good].astype(np.float64), detected)
+        self._pts = c[good].astype(np.float32)
+        self._ids = self._ids[good]
+        self._cohort = self._cohort[good]
+        self._img = img
+        return out
+
+    def _carried(self, ids: np.ndarray, pts: np.ndarray) -> np.ndarray:
+        """Each track's residual image motion in the last step (its translation and zoom, which the
+        gyro does not predict); for tracks new since then, an affine function of the position fitted
+        to the others' (a climb's zoom grows with the distance from the centre). (n, 2) px."""
+        res_ids, res_at, res = self._residual
+        pos = np.minimum(np.searchsorted(res_ids, ids), res_ids.size - 1)
+        seen = res_ids[pos] == ids
+        out = np.empty((ids.size, 2), np.float32)
+        out[seen] = res[pos[seen]]
+        if not seen.all():
+            A = np.column_stack([res_at, np.ones(res_at.shape[0])])
+            coef = np.linalg.lstsq(A, res, rcond=None)[0]
+            out[~seen] = np.column_stack([pts[~seen], np.ones(int((~seen).sum()))]) @ coef
+        return out
+
+    def _track(self, src: np.ndarray, img: np.ndarray, prev: np.ndarray, guess: np.ndarray | None,
+               levels: int) -> tuple[np.ndarray, np.ndarray]:
+        """Lucas-Kanade from ``src`` at ``prev`` into ``img`` (from ``guess`` when given) and the
+        forward-backward check: the positions (n, 2) in ``img`` and which tracks are good."""
+        cfg = self.config
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.lk_iterations, cfg.lk_epsilon_px)
         win = (cfg.window, cfg.window)
-        if predict is not None:
-            guess = np.asarray(predict(self._pts), np.float32).reshape(-1, 1, 2)
-            cur, st, _ = cv2.calcOpticalFlowPyrLK(src, img, prev, guess.copy(), winSize=win, maxLevel=cfg.levels,
+        if guess is not None:
+            cur, st, _ = cv2.calcOpticalFlowPyrLK(src, img, prev, guess.copy(), winSize=win, maxLevel=levels,
                                                   criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-            levels = cfg.levels
         else:
-            levels = cfg.levels_unpredicted
-            cur, st, _ = cv2.calcOpticalFlowPyrLK(self._img, img, prev, None, winSize=win, maxLevel=levels, criteria=crit)
+            cur, st, _ = cv2.calcOpticalFlowPyrLK(src, img, prev, None, winSize=win, maxLevel=levels, criteria=crit)
         # The backward check starts at the original positions, a fraction of a pixel away for a good
         # track: no pyramid is needed for it (a track that needs one has failed anyway).
         # It only has to say whether the track came back, not where to a tenth of a pixel: the small
@@ -199,13 +245,7 @@ class KltTracker:
         h, w = img.shape[:2]
         c = cur.reshape(-1, 2)
         inside = (c[:, 0] >= 0) & (c[:, 1] >= 0) & (c[:, 0] < w - 1) & (c[:, 1] < h - 1)
-        good = (st.ravel() == 1) & (st2.ravel() == 1) & (fb < cfg.fb_threshold_px) & inside
-        out = TrackStep(self._ids[good], self._pts[good].astype(np.float64), c[good].astype(np.float64), detected)
-        self._pts = c[good].astype(np.float32)
-        self._ids = self._ids[good]
-        self._cohort = self._cohort[good]
-        self._img = img
-        return out
+        return c, (st.ravel() == 1) & (st2.ravel() == 1) & (fb < cfg.fb_threshold_px) & inside
 
     def flatten(self, gain: np.ndarray) -> None:
         """Apply a flat field to the last frame (the next is tracked from it), as to the frames after."""

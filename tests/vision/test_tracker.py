@@ -107,3 +107,52 @@ def test_the_previous_frame_turned_by_the_prediction_keeps_a_spin_from_under_tur
     warped = _yaw_sum_error_predicted_deg(poses, images, FlowConfig().warp_turn_deg, first=60)
     assert plain < -0.05  # the under-turn this guards against (-0.10 deg over 360 deg here)
     assert abs(warped) < 0.03 and abs(warped) < 0.3 * abs(plain)  # +0.009 deg
+
+
+def _ground_truth_cur(renderer, pose0, pose1, prev: np.ndarray) -> np.ndarray:
+    """Where the ground points seen at pixels ``prev`` from pose0 appear from pose1 (the ground is z = 0)."""
+    import cv2
+
+    R0, c0 = renderer.camera_pose(*pose0)
+    R1, c1 = renderer.camera_pose(*pose1)
+    x = cv2.undistortPoints(prev.reshape(-1, 1, 2).astype(np.float64), CAMERA.K, CAMERA.dist).reshape(-1, 2)
+    rays = np.column_stack([x, np.ones(len(x))]) @ R0.T
+    X = c0 + rays * (-c0[2] / rays[:, 2])[:, None]
+    img, _ = cv2.projectPoints((X - c1) @ R1, np.zeros(3), np.zeros(3), CAMERA.K, CAMERA.dist)
+    return img.reshape(-1, 2)
+
+
+def test_the_carried_translation_tracks_on_the_base_level_as_the_pyramid_does():
+    """A dash at 10 m (accelerating to 0.4 m, ~20 px, a frame), then a climb (the image zooms out):
+    the gyro predicts none of it. Carrying each track's last residual into its guess, Lucas-Kanade
+    runs without its pyramid level on almost every frame, keeps its tracks, and is as accurate."""
+    renderer = FrameRenderer(CAMERA, MOUNT, make_ground_texture(1024, 0.06, seed=5), noise_std=2.0)
+    rng = np.random.default_rng(1)
+    x = np.cumsum(np.minimum(np.arange(40) * 0.02, 0.4))
+    poses = [(_yaw(0.0), np.array([xi, 0.0, 10.0])) for xi in x]
+    poses += [(_yaw(0.0), np.array([x[-1], 0.0, 10.0 + 0.33 * k])) for k in range(1, 31)]
+    images = [renderer.render(R, p, rng=rng) for R, p in poses]
+    model = CameraModel(CAMERA.K, CAMERA.dist, MOUNT.R_body_cam)
+    levels: dict[bool, list[int]] = {True: [], False: []}
+    errors: dict[bool, list[np.ndarray]] = {True: [], False: []}
+    for carry in (True, False):
+        tracker = KltTracker(TrackerConfig(carry_translation=carry))
+        track = tracker._track
+
+        def counted(src, img, prev, guess, lv, track=track, carry=carry):
+            levels[carry].append(lv)
+            return track(src, img, prev, guess, lv)
+
+        tracker._track = counted
+        for k, img in enumerate(images):
+            step = tracker.step(img, _predictor(model, np.eye(3)) if k else None)
+            if step is not None:
+                assert step.ids.size >= TrackerConfig().min_tracks
+                truth = _ground_truth_cur(renderer, poses[k - 1], poses[k], step.prev)
+                errors[carry].append(np.linalg.norm(step.cur - truth, axis=1))
+    assert levels[False].count(0) == 0
+    assert levels[True].count(0) >= 0.9 * len(images) and len(levels[True]) <= len(images) + 3
+    carried, pyramid = (np.concatenate(errors[c]) for c in (True, False))
+    assert carried.size >= 0.98 * pyramid.size  # no tracks lost for the missing level
+    # Measured against the true image motion: median 0.042 / 0.042 px, p99 0.19 / 0.19 px.
+    assert np.median(carried) <= 1.05 * np.median(pyramid) and np.quantile(carried, 0.99) <= 1.1 * np.quantile(pyramid, 0.99)
