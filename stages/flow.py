@@ -47,9 +47,8 @@ def keyframe_columns(kf: dict) -> dict:
                    "residual_px": kf["residual_px"]}
 
 
-def iter_frames(path: Path, undecodable: list[int], span: tuple[int, int] | None = None, half: bool = False):
-    """Decoded frames of frames.parquet, all or rows ``span[0]..span[1]`` (inclusive), streamed;
-    ``half``: decoded at half size."""
+def iter_frames(path: Path, undecodable: list[int], span: tuple[int, int] | None = None):
+    """Decoded frames of frames.parquet, all or rows ``span[0]..span[1]`` (inclusive), streamed."""
     # pre_buffer=False: with pyarrow's default read-ahead, iterating a multi-GB frames file keeps
     # every buffered column chunk alive (measured: 1.1 GB RSS for 12 000 JPEG frames; 190 MB without).
     pf = pq.ParquetFile(path, pre_buffer=False)
@@ -73,7 +72,7 @@ def iter_frames(path: Path, undecodable: list[int], span: tuple[int, int] | None
                 continue
             try:
                 img = to_gray(c["encoding"][i], c["data"][i], c["width"][i], c["height"][i], c["step"][i],
-                              c["big_endian"][i], half)
+                              c["big_endian"][i])
             except FlightfuseError:
                 undecodable.append(int(c["t_ns"][i]))
                 continue
@@ -131,9 +130,9 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
     # flow.parquet on 2 cores and on 64 (only the number of threads working through them differs).
     n_spans = max(1, int(np.ceil((n_frames - 1) / SPAN_FRAMES)))
     workers = min(workers or usable_cpus(), n_spans)
-    # The vignetting once for the flight, over its first moving frames (tracking only, at half size),
-    # so that every span is flattened from its first frame.
-    vignetting = measure_vignetting(iter_frames(frames_path, [], half=True), model, gyro, cfg, half=True)
+    # The vignetting once for the flight, over its first moving frames (tracking only: ~2 % of the
+    # stage), so that every span is flattened from its first frame.
+    vignetting = measure_vignetting(iter_frames(frames_path, []), model, gyro, cfg)
     if n_spans == 1:
         res = compute_flow(iter_frames(frames_path, undecodable), model, gyro, cfg, progress=progress, tilt=tilt,
                            still=still, vignetting=vignetting)

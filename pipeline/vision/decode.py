@@ -27,24 +27,14 @@ def _rows(data: bytes, height: int, step: int, width_bytes: int, dtype=np.uint8)
     return buf[: step * height].reshape(height, step)[:, :width_bytes]
 
 
-def to_gray(encoding: str, data: bytes, width: int, height: int, step: int = 0, big_endian: bool = False,
-            half: bool = False) -> np.ndarray:
-    """An 8-bit grey image from a compressed (jpeg/png) or raw ROS image; ``half``: at half its width
-    and height (pixel (i, j) averages full pixels 2i..2i+1, 2j..2j+1)."""
+def to_gray(encoding: str, data: bytes, width: int, height: int, step: int = 0, big_endian: bool = False) -> np.ndarray:
+    """An 8-bit grey image from a compressed (jpeg/png) or raw ROS image."""
     enc = encoding.lower()
     if enc in ("jpeg", "png", "jpg"):
-        # A JPEG decodes at half size in its DCT (IMREAD_REDUCED_*: a third of the full decode's time).
-        flag = cv2.IMREAD_REDUCED_GRAYSCALE_2 if half else cv2.IMREAD_GRAYSCALE
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
         if img is None:
             raise FlightfuseError(f"undecodable {enc} frame")
         return img
-    img = _raw_to_gray(enc, encoding, data, width, height, step, big_endian)
-    return cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2), interpolation=cv2.INTER_AREA) if half else img
-
-
-def _raw_to_gray(enc: str, encoding: str, data: bytes, width: int, height: int, step: int,
-                 big_endian: bool) -> np.ndarray:
     if enc in ("mono8", "8uc1"):
         return np.ascontiguousarray(_rows(data, height, step, width))
     if enc in ("mono16", "16uc1") or (enc in _BAYER and enc.endswith("16")):

@@ -34,15 +34,6 @@ class CameraModel:
         T = np.asarray(cam.get("T_cam_imu") if cam.get("T_cam_imu") is not None else np.eye(4), dtype=float)
         return CameraModel(K, dist, T[:3, :3].T, float(cam.get("timeshift_cam_imu") or 0.0))
 
-    def halved(self) -> "CameraModel":
-        """The same camera for images at half the width and height (``decode.to_gray(half=True)``):
-        pixel i of the half image is centred on full pixel 2i + 0.5; the distortion acts on the
-        normalised coordinates and is unchanged."""
-        K = self.K.copy()
-        K[:2, :2] *= 0.5
-        K[:2, 2] = (K[:2, 2] - 0.5) * 0.5
-        return CameraModel(K, self.dist, self.R_body_cam, self.timeshift_s)
-
 
 @dataclass
 class FlowConfig:
@@ -151,15 +142,14 @@ def _gyro_prediction(model: CameraModel, gyro: GyroAttitude | None, prev_t: int 
     return prior_c, _predictor(model, prior_c)
 
 
-def _observe_brightness(obs: list[np.ndarray], i: int, step, img: np.ndarray, scale: float = 1.0) -> bool:
+def _observe_brightness(obs: list[np.ndarray], i: int, step, img: np.ndarray) -> bool:
     """Appends the tracks' brightness in frame ``i`` (frame, track, x, y, brightness) to ``obs``, each
-    smoothed over a few pixels (its window's texture averaged out); whether the image moved.
-    ``scale``: the image's size relative to the camera's (0.5: a half-size first pass)."""
-    blurred = cv2.GaussianBlur(img, (0, 0), 2.0 * scale)
+    smoothed over a few pixels (its window's texture averaged out); whether the image moved."""
+    blurred = cv2.GaussianBlur(img, (0, 0), 2.0)
     xy = step.cur.astype(np.float32)
     bright = cv2.remap(blurred, xy[:, 0].reshape(1, -1), xy[:, 1].reshape(1, -1), cv2.INTER_LINEAR)
     obs.append(np.column_stack([np.full(step.ids.size, i), step.ids, step.cur, bright.reshape(-1, 1)]))
-    return bool(np.median(np.abs(step.cur - step.prev).sum(axis=1)) > 0.5 * scale)
+    return bool(np.median(np.abs(step.cur - step.prev).sum(axis=1)) > 0.5)
 
 
 def _vignetting_of(obs: list[np.ndarray], model: CameraModel) -> np.ndarray:
@@ -194,19 +184,13 @@ def turning_warp(model: CameraModel, prior_c: np.ndarray | None, predict, min_tu
 
 
 def measure_vignetting(frames: Iterable[tuple[int, np.ndarray]], model: CameraModel, gyro: GyroAttitude | None,
-                       cfg: FlowConfig, half: bool = False) -> np.ndarray | None:
+                       cfg: FlowConfig) -> np.ndarray | None:
     """The flight's vignetting (log V = a x^2 + b y^2 + c r^4, pipeline.vision.vignetting) from the
     tracks' brightness over its first ``cfg.vignetting_frames`` moving frames: tracking only, no fits
     (a first pass, so that every span of the flight is flattened from its first frame; estimated in
-    each span, the first 300 moving frames of every span were not). None: too few moving frames.
-
-    ``half``: the frames are at half size (``decode.to_gray(half=True)``). The fall-off is smooth
-    over the image, so a quarter of the pixels measure it as well, and a JPEG decodes at half size
-    in a third of the time."""
+    each span, the first 300 moving frames of every span were not). None: too few moving frames."""
     if cfg.vignetting_frames <= 0:
         return None
-    scale = 0.5 if half else 1.0
-    model = model.halved() if half else model
     tracker = KltTracker(cfg.tracker)
     shift_ns = int(round(_measuring_shift_s(model, cfg) * 1e9))
     obs: list[np.ndarray] = []
@@ -215,7 +199,7 @@ def measure_vignetting(frames: Iterable[tuple[int, np.ndarray]], model: CameraMo
         _, predict = _gyro_prediction(model, gyro, prev_t, t_cam, shift_ns)
         step, img_m, cur_mean = _tracked(tracker, img, prev_mean if prev_t is not None else None, predict)
         if step is not None and step.ids.size:
-            moving += _observe_brightness(obs, i, step, img_m, scale)
+            moving += _observe_brightness(obs, i, step, img_m)
             if moving >= cfg.vignetting_frames:
                 return _vignetting_of(obs, model)
         prev_t, prev_mean = t_cam, cur_mean
