@@ -57,8 +57,10 @@ class TrackerConfig:
     # which the gyro cannot see) is added to the next guess: the guess is then good to the change of
     # velocity in one frame, and Lucas-Kanade runs on the base level alone (no pyramid: a third of
     # its cost). Where more than retrack_lost_share of the tracks fail that way, the frame is tracked
-    # again with the pyramid (levels).
-    carry_translation: bool = True
+    # again with the pyramid (levels). Off by default: on the natural ground it tracks as the pyramid
+    # does (0.03 px) for ~10 % of the flow's time, but on the lawn (self-similar grass) the base level
+    # lands some tracks in other minima, and seed 3's fused yaw went 0.208 -> 0.296 deg (session 11).
+    carry_translation: bool = False
     retrack_lost_share: float = 0.2
 
 
