@@ -5,7 +5,7 @@ that both see the machine's same moments; wall time and peak RSS from /usr/bin/t
 
     python benchmarks/bench_flow_process.py [FLIGHT_DIR] [--runs 2]   (default: data/flights/flight)
 
-The flight folder is copied per run (the flow stage writes into it), its frames linked.
+Each run gets a fresh folder with the flight's inputs linked (the flow stage writes its outputs there).
 """
 
 from __future__ import annotations

@@ -190,7 +190,6 @@ class KltTracker:
             src = cv2.warpAffine(self._img, warp, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR,
                                  borderMode=cv2.BORDER_REPLICATE)
             prev = (self._pts @ warp[:, :2].T.astype(np.float32) + warp[:, 2].astype(np.float32)).reshape(-1, 1, 2)
-        guess = None
         if predict is not None:
             rotated = np.asarray(predict(self._pts), np.float32).reshape(-1, 2)  # the gyro's part
             carried = cfg.carry_translation and self._residual is not None
@@ -198,7 +197,9 @@ class KltTracker:
             c, good = self._track(src, img, prev, guess, 0 if carried else cfg.levels)
             if carried and good.mean() < 1.0 - cfg.retrack_lost_share:
                 c, good = self._track(src, img, prev, guess, cfg.levels)
-            self._residual = (self._ids[good], c[good], c[good] - rotated[good]) if good.sum() >= 10 else None
+            # Kept only for the carry (off by default): no indexing on the hot path otherwise.
+            self._residual = ((self._ids[good], c[good], c[good] - rotated[good])
+                              if cfg.carry_translation and good.sum() >= 10 else None)
         else:
             c, good = self._track(src, img, prev, None, cfg.levels_unpredicted)
             self._residual = None
