@@ -64,14 +64,20 @@ def main() -> None:
     from pipeline.estimation.smoother import combine_two_filters, run_backward
 
     cfg = FilterConfig()
-    best = 0.0
-    for _ in range(2):  # the first call also loads the compiled combination helpers
+    best = marginal = 0.0
+    for i in range(6):  # the first call also loads the compiled combination helpers: not counted
         t0 = time.perf_counter()
         fwd = run_filter(T, G, A, np.eye(3), np.zeros(3), P0, noise, cfg, flow)
+        t1 = time.perf_counter()
         bwd = run_backward(T, G, A, fwd.R[-1], fwd.bias[-1], P0, noise, cfg, flow)
         combine_two_filters(fwd, bwd, cfg.accel_tilt_floor_rad)
-        best = max(best, T.size / (time.perf_counter() - t0))
+        t2 = time.perf_counter()
+        if i:
+            best = max(best, T.size / (t2 - t0))
+            marginal = max(marginal, T.size / (t2 - t1))
     print(f"  {'fused_smoothed (fwd+bwd+comb.)':30s} {best / 1e6:6.2f} M samples/s")
+    # In estimate_all the forward pass is `fused` itself: what the smoothed estimate adds to it.
+    print(f"  {'  of which after fused (bwd+comb.)':30s} {marginal / 1e6:6.2f} M samples/s")
     try:  # the peers' own calls, without our wrappers' heading alignment: the references
         from vqf import VQF, offlineVQF
 
@@ -80,7 +86,7 @@ def main() -> None:
         for name, fn in (("VQF.updateBatch (raw)", lambda: VQF(dt).updateBatch(Gc, Ac)),
                          ("vqf.offlineVQF (raw)", lambda: offlineVQF(Gc, Ac, None, dt))):
             best = 0.0
-            for _ in range(3):
+            for _ in range(5):
                 t0 = time.perf_counter()
                 fn()
                 best = max(best, T.size / (time.perf_counter() - t0))

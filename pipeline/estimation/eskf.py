@@ -242,10 +242,14 @@ def _gain_terms(P, H, Rm, C, Sy):
 def _exp_jr_into(v, dR, Jr):
     """Rodrigues' exp and the right Jacobian of v, written into dR and Jr (no allocation)."""
     th2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
-    th = np.sqrt(th2)
-    if th < 1e-6:
-        a, bb, c = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0, 1.0 / 6.0
+    if th2 < 1e-4:
+        # Taylor series to th^8 (next terms < 1e-24 here): an IMU step's rotation is this small, and
+        # sqrt, sin and cos were a third of a gyro-only step's time.
+        a = 1.0 - th2 / 6.0 * (1.0 - th2 / 20.0 * (1.0 - th2 / 42.0 * (1.0 - th2 / 72.0)))
+        bb = 0.5 * (1.0 - th2 / 12.0 * (1.0 - th2 / 30.0 * (1.0 - th2 / 56.0 * (1.0 - th2 / 90.0))))
+        c = (1.0 - th2 / 20.0 * (1.0 - th2 / 42.0 * (1.0 - th2 / 72.0 * (1.0 - th2 / 110.0)))) / 6.0
     else:
+        th = np.sqrt(th2)
         a = np.sin(th) / th
         bb = (1.0 - np.cos(th)) / th2
         c = (th - np.sin(th)) / (th2 * th)
@@ -641,20 +645,16 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
          use_accel, use_flow, accel_sigma, accel_gate_g, accel_gate_rate, flow_gate, accel_every,
          flow_scale_error, flow_floor, recover_after, recover_bias, still, q_white, tilt_floor2,
          adapt_on, adapt_w_accel, adapt_w_flow, accel_gate, accel_change_gate, adapt_cap,
-         cam_t, cam_up, cam_cov, cam_floor2, cam_gate, cam_hold_ns, tilt_rate_gate, cam_n_est):
+         cam_t, cam_up, cam_cov, cam_floor2, cam_gate, cam_hold_ns, tilt_rate_gate, cam_n_est, Rs, bs, Ps, bas):
+    """``Rs`` (n, 3, 3), ``bs`` (n, 3), ``Ps`` (n, 6, 6), ``bas`` (n, 3): the outputs, allocated by the
+    caller (run_filter) and every row written here. Ps holds the (attitude, gyro bias) block of the
+    covariance (the accelerometer bias is a nuisance state) once per epoch: it changes only where
+    _flush or an update runs, and sample k's is Ps[P_at[k]]; its pages beyond the epochs are never
+    touched."""
     n = t_ns.shape[0]
-    # Every row is written below: np.empty spares a pass over ~400 bytes a sample (zeroing 100 MB of
-    # covariances took a fifth of the filter's time).
-    Rs = np.empty((n, 3, 3))
-    bs = np.empty((n, 3))
-    # The (attitude, gyro bias) block of the covariance (the accelerometer bias is a nuisance state),
-    # once per epoch: it changes only where _flush or an update runs, and sample k's is
-    # Ps[P_at[k]]. Pages of Ps beyond the epochs are never touched.
-    Ps = np.empty((n, 6, 6))
     P_at = np.empty(n, np.int32)
     n_ep = 0
     dirty = False
-    bas = np.empty((n, 3))
     R = R0.copy()  # updated in place by _advance
     b = b0.copy()  # gyro bias (0:3) and accelerometer bias (3:6)
     P = P0.copy()
@@ -992,7 +992,11 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         np.ascontiguousarray(cam[0], dtype=np.int64), np.ascontiguousarray(cam[1], dtype=np.float64),
         np.ascontiguousarray(cam[2], dtype=np.float64), float(config.camera_tilt_floor_rad**2),
         float(config.camera_tilt_gate), int(config.camera_supersedes_gravity_s * 1e9),
-        bool(config.gate_tilt_rate_only), 6 if config.camera_tilt_considers_accel_bias else 9)
+        bool(config.gate_tilt_rate_only), 6 if config.camera_tilt_considers_accel_bias else 9,
+        # numpy's np.empty, not numba's: numpy asks for transparent huge pages on large arrays, and the
+        # covariance stack's first touch cost 5000 page faults (~12 ms, a tenth of the filter's time
+        # on 30 min) in numba's allocation. np.empty, not zeros: every row used is written.
+        np.empty((t_ns.size, 3, 3)), np.empty((t_ns.size, 3)), np.empty((t_ns.size, 6, 6)), np.empty((t_ns.size, 3)))
     return FilterOutput(Rs, bs, Ps, int(fu), int(fr), int(au), int(zu), float(sa), float(sf), float(ma), float(mf),
                         int(cu), int(cr), upd, bas, P_at, P_last)
 

@@ -24,14 +24,34 @@ is -R01 n: covariance R01 C R01^T.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numba
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, _exp_jr_into, _log_into, _tilt_floor, run_filter
+from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, _tilt_floor, run_filter
+from pipeline.executor import usable_cpus
 
 
 UNKNOWN_HEADING_VAR = 1e4  # [rad^2]: no heading information (1e8 times a 1-deg variance)
+PARALLEL_MIN_SAMPLES = 50_000  # below this a second thread costs more than it saves
+
+
+@numba.njit(cache=True)
+def _conjugated(R, C):
+    """R_i C_i R_i^T for (n, 3, 3) stacks: numpy's batched matmul or einsum spend ~12-17 ms on 36 000
+    3x3 triples (its per-matrix dispatch), this loop ~1 ms."""
+    out = np.empty_like(C)
+    T = np.empty((3, 3))
+    for n in range(R.shape[0]):
+        for i in range(3):
+            for j in range(3):
+                T[i, j] = R[n, i, 0] * C[n, 0, j] + R[n, i, 1] * C[n, 1, j] + R[n, i, 2] * C[n, 2, j]
+        for i in range(3):
+            for j in range(3):
+                out[n, i, j] = T[i, 0] * R[n, j, 0] + T[i, 1] * R[n, j, 1] + T[i, 2] * R[n, j, 2]
+    return out
 
 
 def reverse_flow(flow: dict | None) -> dict | None:
@@ -39,7 +59,7 @@ def reverse_flow(flow: dict | None) -> dict | None:
     if flow is None:
         return None
     R01 = Rotation.from_rotvec(np.array(flow["rotvec"], dtype=float).reshape(-1, 3)).as_matrix()  # a copy: scipy refuses read-only views
-    cov = np.einsum("nij,njk,nlk->nil", R01, np.asarray(flow["cov"], dtype=float), R01)
+    cov = _conjugated(R01, np.ascontiguousarray(flow["cov"], dtype=float))
     out = {"t0_ns": -np.asarray(flow["t1_ns"], dtype=np.int64), "t1_ns": -np.asarray(flow["t0_ns"], dtype=np.int64),
            "rotvec": -np.asarray(flow["rotvec"], dtype=float), "cov": cov, "ok": np.asarray(flow["ok"], dtype=bool)}
     if "up_t_ns" in flow:  # tilt measurements are of an instant: only their times reverse
@@ -56,6 +76,20 @@ def _negated_bias(P: np.ndarray) -> np.ndarray:
     return Q
 
 
+@numba.njit(cache=True)
+def _reversed_negated_bias(P):
+    """``_negated_bias(P[::-1])`` in one pass over the (n, 6, 6) stack (a copy, a reversal and two
+    strided negations in numpy took ~10 ms on 72 000 epochs)."""
+    n = P.shape[0]
+    out = np.empty_like(P)
+    for k in range(n):
+        for i in range(6):
+            for j in range(6):
+                v = P[n - 1 - k, i, j]
+                out[k, i, j] = -v if (i < 3) != (j < 3) else v
+    return out
+
+
 def run_backward(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R_end: np.ndarray, b_end: np.ndarray,
                  P_end: np.ndarray, noise: GyroNoise, config: FilterConfig, flow: dict | None = None,
                  still: np.ndarray | None = None, accel_bias0: np.ndarray | None = None,
@@ -67,7 +101,7 @@ def run_backward(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R_end: n
                      reverse_flow(flow), None if still is None else still[::-1], accel_bias0, accel_bias_cov0)
     # Per-epoch covariances reverse with their index (sample k keeps its own): no per-sample copy.
     P_at = None if res.P_at is None else (res.P.shape[0] - 1 - res.P_at[::-1]).astype(np.int32)
-    return FilterOutput(res.R[::-1].copy(), -res.bias[::-1], _negated_bias(res.P[::-1]), res.flow_used,
+    return FilterOutput(res.R[::-1].copy(), -res.bias[::-1], _reversed_negated_bias(res.P), res.flow_used,
                         res.flow_rejected, res.accel_used, res.zero_rate_used, res.accel_noise_scale,
                         res.flow_noise_scale, camera_tilt_used=res.camera_tilt_used,
                         camera_tilt_rejected=res.camera_tilt_rejected,
@@ -120,135 +154,161 @@ def _mm6(A, B, out, transpose_b):
             out[i, j] = v
 
 
-@numba.njit(cache=True)
-def _combine(Rf, bf, Pf, f_at, Rb, bb, Pb_in, b_at, tilt_floor2, keep_heading, unknown_heading_var):
-    """``Pf[f_at[k]]``, ``Pb_in[b_at[k]]``: the passes' covariances at sample k (one per epoch).
+@numba.njit(cache=True, nogil=True)
+def _combine_range(Rf, bf, Pf, f_at, Rb, bb, Pb_in, b_at, seg, k0, k1, tilt_floor2, keep_heading,
+                   unknown_heading_var, R, bias, P):
+    """Samples k0..k1-1 of the combination, written into R, bias and P (P[seg[k]]: the covariance
+    of sample k's segment); k0 must begin a segment. ``Pf[f_at[k]]``, ``Pb_in[b_at[k]]``: the
+    passes' covariances at sample k (one per epoch). nogil: two ranges run on two threads.
 
     Both covariances change only at their epochs, so over a run of samples where neither changes
     (a segment) S0 = P_f + P_b is one matrix: inverted once, at the segment's first sample. The
     heading inflation V u u^T (u: world up in the backward body axes) follows the body at every
     sample and is a rank-one term, so S^-1 = S0^-1 - c g g^T with g = S0^-1 U, U = (u, 0),
-    c = V / (1 + V U^T g) (Sherman-Morrison), and the gain K = P_f S^-1 costs O(36) a sample
-    instead of a 6x6 solve. The combined covariance is kept per segment (taken at its first
-    sample, P_at indexing it), as the passes keep theirs per epoch."""
-    n = Rf.shape[0]
-    R = np.empty_like(Rf)
-    bias = np.empty_like(bf)
-    P = np.empty((n, 6, 6))
-    P_at = np.empty(n, np.int32)
-    dx = np.empty(6)
+    c = V / (1 + V U^T g) (Sherman-Morrison), and the correction K d = X^T d - c (c_v) (g . d)
+    (X = S0^-1 P_f, c_v = X^T U) costs O(36) a sample without forming K. The combined covariance
+    is kept per segment (taken at its first sample), as the passes keep theirs per epoch.
+
+    With the heading row taken out of the gain (K' = M K, M = I - U U^T), the Joseph form
+    (I - K')P_f(I - K')^T + K' P_b K'^T (P_b with the inflation) equals P_f - W - U (W U)^T with
+    W = K' P_f, since K' S = M P_f for S = P_f + P_b: one 6x6 product a segment instead of four."""
     dR = np.empty((3, 3))
-    Jr = np.empty((3, 3))
-    d = np.empty(6)
-    Pb = np.empty((6, 6))
     S = np.empty((6, 6))
     Si = np.empty((6, 6))
     X0 = np.empty((6, 6))
     K = np.empty((6, 6))
-    IK = np.empty((6, 6))
-    T = np.empty((6, 6))
-    Pk = np.empty((6, 6))
-    T2 = np.empty((6, 6))
+    W = np.empty((6, 6))
     Pfk = np.empty((6, 6))
+    T2 = np.empty((6, 6))
     EYE = np.eye(6)
     A3 = np.empty((3, 3))
-    B3 = np.empty((3, 3))
-    r = np.empty(3)
-    u = np.empty(3)
+    d = np.empty(6)
+    dx = np.empty(6)
     gv = np.empty(6)
     cv = np.empty(6)
+    z = np.empty(6)
     SA = np.empty((6, 6))  # _solve6's scratch
-    n_seg = -1
-    last_f = -1
-    last_b = -1
-    # No array is reassigned or sliced inside the loop: numba reference-counts each at every iteration.
-    for k in range(n):
-        fk = f_at[k]
-        bk = b_at[k]
-        new_segment = fk != last_f or bk != last_b
-        for i in range(3):  # B3 = Rf^T Rb
-            for j in range(3):
-                B3[i, j] = Rf[k, 0, i] * Rb[k, 0, j] + Rf[k, 1, i] * Rb[k, 1, j] + Rf[k, 2, i] * Rb[k, 2, j]
-        _log_into(B3, r)
+    # Scalars and no array views or helper calls per sample: in numba each array argument or view
+    # costs atomic reference counting, a large share of a loop this short.
+    for k in range(k0, k1):
+        new_segment = k == k0 or seg[k] != seg[k - 1]
+        # B = Rf^T Rb and its rotation vector (the backward estimate in the forward's error state).
+        b00 = Rf[k, 0, 0] * Rb[k, 0, 0] + Rf[k, 1, 0] * Rb[k, 1, 0] + Rf[k, 2, 0] * Rb[k, 2, 0]
+        b11 = Rf[k, 0, 1] * Rb[k, 0, 1] + Rf[k, 1, 1] * Rb[k, 1, 1] + Rf[k, 2, 1] * Rb[k, 2, 1]
+        b22 = Rf[k, 0, 2] * Rb[k, 0, 2] + Rf[k, 1, 2] * Rb[k, 1, 2] + Rf[k, 2, 2] * Rb[k, 2, 2]
+        b01 = Rf[k, 0, 0] * Rb[k, 0, 1] + Rf[k, 1, 0] * Rb[k, 1, 1] + Rf[k, 2, 0] * Rb[k, 2, 1]
+        b10 = Rf[k, 0, 1] * Rb[k, 0, 0] + Rf[k, 1, 1] * Rb[k, 1, 0] + Rf[k, 2, 1] * Rb[k, 2, 0]
+        b02 = Rf[k, 0, 0] * Rb[k, 0, 2] + Rf[k, 1, 0] * Rb[k, 1, 2] + Rf[k, 2, 0] * Rb[k, 2, 2]
+        b20 = Rf[k, 0, 2] * Rb[k, 0, 0] + Rf[k, 1, 2] * Rb[k, 1, 0] + Rf[k, 2, 2] * Rb[k, 2, 0]
+        b12 = Rf[k, 0, 1] * Rb[k, 0, 2] + Rf[k, 1, 1] * Rb[k, 1, 2] + Rf[k, 2, 1] * Rb[k, 2, 2]
+        b21 = Rf[k, 0, 2] * Rb[k, 0, 1] + Rf[k, 1, 2] * Rb[k, 1, 1] + Rf[k, 2, 2] * Rb[k, 2, 1]
+        v0, v1, v2 = 0.5 * (b21 - b12), 0.5 * (b02 - b20), 0.5 * (b10 - b01)  # sin(th) times the axis
+        x2 = v0 * v0 + v1 * v1 + v2 * v2
+        if x2 < 1e-4 and b00 + b11 + b22 > 1.0:
+            # th / sin(th) = asin(x) / x as a series in x = sin(th) < 0.01 (terms beyond < 1e-22): the
+            # passes differ by far less than that, and arccos and sin were a fifth of a sample's time.
+            s = 1.0 + x2 * (1.0 / 6.0 + x2 * (3.0 / 40.0 + x2 * (5.0 / 112.0 + x2 * 35.0 / 1152.0)))
+        else:
+            c = min(1.0, max(-1.0, (b00 + b11 + b22 - 1.0) * 0.5))
+            th = np.arccos(c)
+            s = 1.0 if th < 1e-7 else th / np.sin(th)
+        d[0] = v0 * s
+        d[1] = v1 * s
+        d[2] = v2 * s
         for i in range(3):
-            d[i] = r[i]
             d[3 + i] = bb[k, i] - bf[k, i]
-            u[i] = Rb[k, 2, i]  # world up in the backward body axes (third row of R_b)
+        u0, u1, u2 = Rb[k, 2, 0], Rb[k, 2, 1], Rb[k, 2, 2]  # world up in the backward body axes
         if new_segment:
-            last_f = fk
-            last_b = bk
+            fk = f_at[k]
+            bk = b_at[k]
             for i in range(6):
                 for j in range(6):
                     Pfk[i, j] = Pf[fk, i, j]
-                    Pb[i, j] = Pb_in[bk, i, j]
             for i in range(6):
                 for j in range(6):
-                    S[i, j] = 0.5 * (Pfk[i, j] + Pb[i, j] + Pfk[j, i] + Pb[j, i])
+                    S[i, j] = 0.5 * (Pfk[i, j] + Pb_in[bk, i, j] + Pfk[j, i] + Pb_in[bk, j, i])
             _solve6(S, EYE, Si, SA)  # S0^-1
             _mm6(Si, Pfk, X0, False)  # S0^-1 P_f
-        # g = S0^-1 U, alpha = U^T g, c = U^T S0^-1 P_f: the rank-one correction of X = S^-1 P_f.
-        alpha = 0.0
+        # g = S0^-1 U, alpha = U^T g, c_v = X^T U: the rank-one correction.
         for i in range(6):
-            gv[i] = Si[i, 0] * u[0] + Si[i, 1] * u[1] + Si[i, 2] * u[2]
-            cv[i] = u[0] * X0[0, i] + u[1] * X0[1, i] + u[2] * X0[2, i]
-        for i in range(3):
-            alpha += u[i] * gv[i]
+            gv[i] = Si[i, 0] * u0 + Si[i, 1] * u1 + Si[i, 2] * u2
+            cv[i] = u0 * X0[0, i] + u1 * X0[1, i] + u2 * X0[2, i]
+        alpha = u0 * gv[0] + u1 * gv[1] + u2 * gv[2]
         coef = unknown_heading_var / (1.0 + unknown_heading_var * alpha)
+        gd = 0.0
+        for j in range(6):
+            gd += gv[j] * d[j]
         for i in range(6):
+            v = -coef * cv[i] * gd
             for j in range(6):
-                K[i, j] = X0[j, i] - coef * gv[j] * cv[i]  # K = P_f S^-1 = X^T (both symmetric)
-        if keep_heading:
-            # K' = M K with M removing the rotation about world up from the attitude rows.
-            for j in range(6):
-                proj = u[0] * K[0, j] + u[1] * K[1, j] + u[2] * K[2, j]
-                for i in range(3):
-                    K[i, j] -= u[i] * proj
-        for i in range(6):
-            s = 0.0
-            for j in range(6):
-                s += K[i, j] * d[j]
-            dx[i] = s
+                v += X0[j, i] * d[j]
+            dx[i] = v
+        if keep_heading:  # M dx: no correction about world up
+            proj = u0 * dx[0] + u1 * dx[1] + u2 * dx[2]
+            dx[0] -= u0 * proj
+            dx[1] -= u1 * proj
+            dx[2] -= u2 * proj
+        # R = Rf Exp(dx[0:3]) (Rodrigues).
+        x, y, zz = dx[0], dx[1], dx[2]
+        th2 = x * x + y * y + zz * zz
+        if th2 < 1e-4:  # Taylor series to th^8, as eskf._exp_jr_into
+            a = 1.0 - th2 / 6.0 * (1.0 - th2 / 20.0 * (1.0 - th2 / 42.0 * (1.0 - th2 / 72.0)))
+            bq = 0.5 * (1.0 - th2 / 12.0 * (1.0 - th2 / 30.0 * (1.0 - th2 / 56.0 * (1.0 - th2 / 90.0))))
+        else:
+            th = np.sqrt(th2)
+            a = np.sin(th) / th
+            bq = (1.0 - np.cos(th)) / th2
+        dR[0, 0] = 1.0 + bq * (x * x - th2)
+        dR[1, 1] = 1.0 + bq * (y * y - th2)
+        dR[2, 2] = 1.0 + bq * (zz * zz - th2)
+        dR[0, 1] = -a * zz + bq * x * y
+        dR[1, 0] = a * zz + bq * x * y
+        dR[0, 2] = a * y + bq * x * zz
+        dR[2, 0] = -a * y + bq * x * zz
+        dR[1, 2] = -a * x + bq * y * zz
+        dR[2, 1] = a * x + bq * y * zz
         for i in range(3):
-            r[i] = dx[i]
-        _exp_jr_into(r, dR, Jr)
-        for i in range(3):
+            r0, r1, r2 = Rf[k, i, 0], Rf[k, i, 1], Rf[k, i, 2]
             for j in range(3):
-                A3[i, j] = Rf[k, i, 0] * dR[0, j] + Rf[k, i, 1] * dR[1, j] + Rf[k, i, 2] * dR[2, j]
-                R[k, i, j] = A3[i, j]
-        for i in range(3):
+                v = r0 * dR[0, j] + r1 * dR[1, j] + r2 * dR[2, j]
+                A3[i, j] = v
+                R[k, i, j] = v
             bias[k, i] = bf[k, i] + dx[3 + i]
         if new_segment:
-            n_seg += 1
-            if keep_heading:
-                # Joseph form: P = (I - K) P_f (I - K)^T + K P_b K^T (P_b with the heading inflation).
-                for i in range(3):
-                    for j in range(3):
-                        Pb[i, j] += unknown_heading_var * u[i] * u[j]
-                for i in range(6):
-                    for j in range(6):
-                        IK[i, j] = (1.0 if i == j else 0.0) - K[i, j]
-                _mm6(IK, Pfk, T, False)
-                _mm6(T, IK, Pk, True)
-                _mm6(K, Pb, T, False)
-                _mm6(T, K, T2, True)
-                for i in range(6):
-                    for j in range(6):
-                        Pk[i, j] += T2[i, j]
-            else:
-                _mm6(K, Pfk, T, False)
-                for i in range(6):
-                    for j in range(6):
-                        Pk[i, j] = Pfk[i, j] - T[i, j]
+            # K = X^T - c c_v g^T, its attitude rows without the heading (M K) when keep_heading.
             for i in range(6):
                 for j in range(6):
-                    T2[i, j] = 0.5 * (Pk[i, j] + Pk[j, i])
+                    K[i, j] = X0[j, i] - coef * gv[j] * cv[i]
+            if keep_heading:
+                for j in range(6):
+                    proj = u0 * K[0, j] + u1 * K[1, j] + u2 * K[2, j]
+                    K[0, j] -= u0 * proj
+                    K[1, j] -= u1 * proj
+                    K[2, j] -= u2 * proj
+            _mm6(K, Pfk, W, False)
+            for i in range(6):
+                z[i] = (W[i, 0] * u0 + W[i, 1] * u1 + W[i, 2] * u2) if keep_heading else 0.0
+            for i in range(6):
+                for j in range(6):
+                    v = Pfk[i, j] - W[i, j]
+                    if i == 0:
+                        v -= u0 * z[j]
+                    elif i == 1:
+                        v -= u1 * z[j]
+                    elif i == 2:
+                        v -= u2 * z[j]
+                    T2[i, j] = v
+            for i in range(6):
+                for j in range(i, 6):
+                    v = 0.5 * (T2[i, j] + T2[j, i])
+                    T2[i, j] = v
+                    T2[j, i] = v
             if tilt_floor2 > 0.0:
                 _tilt_floor(A3, T2, tilt_floor2)  # the filters' floor, kept in the combination
+            sk = seg[k]
             for i in range(6):
                 for j in range(6):
-                    P[n_seg, i, j] = T2[i, j]
-        P_at[k] = n_seg
-    return R, bias, P[:n_seg + 1], P_at
+                    P[sk, i, j] = T2[i, j]
 
 
 def combine_two_filters(fwd: FilterOutput, bwd: FilterOutput, tilt_floor_rad: float = 0.0,
@@ -265,13 +325,35 @@ def combine_two_filters(fwd: FilterOutput, bwd: FilterOutput, tilt_floor_rad: fl
     moves the heading through its forward correlation with the bias, a linearisation of many seconds
     of turns that moved it the wrong way (smoothed heading errors 1.5-2x the forward's on the
     simulated kinds); the covariance then follows the gain actually used (Joseph form, valid for any
-    gain). One numba loop over the samples (6x6 algebra once a segment, O(36) a sample)."""
+    gain). One numba loop over the samples (6x6 algebra once a segment, O(36) a sample), split in two
+    ranges on two threads where two cores are usable."""
     c = np.ascontiguousarray
+
     def at(out: FilterOutput) -> np.ndarray:
         return np.arange(out.R.shape[0], dtype=np.int32) if out.P_at is None else c(out.P_at, dtype=np.int32)
 
-    R, bias, P, P_at = _combine(c(fwd.R), c(fwd.bias), c(fwd.P), at(fwd), c(bwd.R), c(bwd.bias), c(bwd.P), at(bwd),
-                                float(tilt_floor_rad**2), bool(keep_forward_heading), float(UNKNOWN_HEADING_VAR))
+    f_at, b_at = at(fwd), at(bwd)
+    n = f_at.size
+    # A segment begins wherever either pass's covariance changes.
+    new = np.ones(n, bool)
+    new[1:] = (f_at[1:] != f_at[:-1]) | (b_at[1:] != b_at[:-1])
+    seg = (np.cumsum(new, dtype=np.int64) - 1).astype(np.int32)
+    R = np.empty((n, 3, 3))
+    bias = np.empty((n, 3))
+    P = np.empty((int(seg[-1]) + 1 if n else 0, 6, 6))
+    args = (c(fwd.R), c(fwd.bias), c(fwd.P), f_at, c(bwd.R), c(bwd.bias), c(bwd.P), b_at, seg)
+    opts = (float(tilt_floor_rad**2), bool(keep_forward_heading), float(UNKNOWN_HEADING_VAR), R, bias, P)
+    # Two ranges split at a segment's start on two threads (results identical to one range).
+    later = np.flatnonzero(new[n // 2:])
+    if usable_cpus() > 1 and n >= PARALLEL_MIN_SAMPLES and later.size:
+        mid = n // 2 + int(later[0])
+        with ThreadPoolExecutor(2) as pool:
+            jobs = [pool.submit(_combine_range, *args, k0, k1, *opts) for k0, k1 in ((0, mid), (mid, n))]
+            for job in jobs:
+                job.result()
+    else:
+        _combine_range(*args, 0, n, *opts)
+    P_at = seg
     return FilterOutput(R, bias, P, fwd.flow_used + bwd.flow_used,
                         fwd.flow_rejected + bwd.flow_rejected, fwd.accel_used + bwd.accel_used,
                         fwd.zero_rate_used + bwd.zero_rate_used, P_at=P_at)

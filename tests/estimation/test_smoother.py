@@ -6,9 +6,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.estimation.eskf import FilterConfig, GyroNoise, run_filter
+from pipeline.estimation import smoother
+from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, run_filter
 from pipeline.estimation.fuse import WARMUP_TIME_S, Initial, bias_drift_rate, warmup_bias_psd
-from pipeline.estimation.smoother import combine_two_filters, reverse_flow, run_backward
+from pipeline.estimation.smoother import UNKNOWN_HEADING_VAR, combine_two_filters, reverse_flow, run_backward
 from pipeline.so3 import integrate_gyro
 
 NOISE = GyroNoise(2e-4, 3e-6, 4.8e-5, 100.0)
@@ -76,6 +77,70 @@ def test_backward_pass_and_the_smoother_on_a_known_motion():
             np.testing.assert_allclose(bwd.bias[0], BIAS, atol=2e-4)
             assert max(e_f, e_b) < limit
         assert np.linalg.eigvalsh(sm.P[::100]).min() > 0
+
+
+def _textbook_combination(Rf, bf, Pf, Rb, bb, Pb, keep_heading: bool):
+    """One sample of the two-filter combination from the formulas: d, the inflated P_b, K = P_f S^-1,
+    the heading row removed (K' = M K), Joseph form."""
+    u = Rb[2]  # world up in the backward body axes
+    d = np.concatenate([Rotation.from_matrix(Rf.T @ Rb).as_rotvec(), bb - bf])
+    U = np.concatenate([u, np.zeros(3)])
+    Pbi = Pb + UNKNOWN_HEADING_VAR * np.outer(U, U)
+    K = Pf @ np.linalg.inv(Pf + Pbi)
+    if keep_heading:
+        K = (np.eye(6) - np.outer(U, U)) @ K
+    dx = K @ d
+    IK = np.eye(6) - K
+    P = IK @ Pf @ IK.T + K @ Pbi @ K.T
+    return Rf @ Rotation.from_rotvec(dx[:3]).as_matrix(), bf + dx[3:], P
+
+
+def _random_passes(n: int, seed: int):
+    """Forward and backward outputs a few tenths of a degree apart, covariances changing every few
+    samples at different samples in each pass (as the filters' epochs do)."""
+    rng = np.random.default_rng(seed)
+    Rf = Rotation.random(n, random_state=seed)
+    Rb = Rf * Rotation.from_rotvec(rng.normal(0, np.radians(0.3), (n, 3)))
+    bf = rng.normal(0, 0.01, (n, 3))
+    bb = bf + rng.normal(0, 1e-3, (n, 3))
+
+    def covariances(m):
+        A = rng.normal(size=(m, 6, 6)) * np.array([1e-3] * 3 + [1e-4] * 3)[:, None]
+        return A @ A.transpose(0, 2, 1) + np.diag([1e-6] * 3 + [1e-8] * 3)
+
+    def epochs():
+        at = np.cumsum(rng.random(n) < 0.3).astype(np.int32)
+        return at - at[0]
+
+    f_at, b_at = epochs(), epochs()
+    fwd = FilterOutput(Rf.as_matrix(), bf, covariances(f_at[-1] + 1), 0, 0, 0, P_at=f_at)
+    bwd = FilterOutput(Rb.as_matrix(), bb, covariances(b_at[-1] + 1), 0, 0, 0, P_at=b_at)
+    return fwd, bwd
+
+
+def test_the_combination_is_the_textbook_two_filter_formula_at_every_sample():
+    """Against K = P_f (P_f + P_b)^-1 with P_b inflated about world up, the Joseph form and the heading
+    row taken out: what the kernel computes with Sherman-Morrison and its one-product covariance."""
+    fwd, bwd = _random_passes(400, seed=3)
+    for keep in (True, False):
+        sm = combine_two_filters(fwd, bwd, keep_forward_heading=keep)
+        for k in range(0, 400, 7):
+            R, b, P = _textbook_combination(fwd.R[k], fwd.bias[k], fwd.covariance(k), bwd.R[k], bwd.bias[k],
+                                            bwd.covariance(k), keep)
+            np.testing.assert_allclose(sm.R[k], R, atol=1e-10)  # V = 1e4 costs the inverse digits
+            np.testing.assert_allclose(sm.bias[k], b, rtol=0, atol=1e-10)
+            if k == 0 or sm.P_at[k] != sm.P_at[k - 1]:  # the covariance is its segment's first sample's
+                np.testing.assert_allclose(sm.covariance(k), 0.5 * (P + P.T), rtol=0, atol=1e-7 * np.abs(P).max())
+
+
+def test_the_combination_on_two_threads_equals_one_thread(monkeypatch):
+    fwd, bwd = _random_passes(2 * smoother.PARALLEL_MIN_SAMPLES, seed=4)
+    monkeypatch.setattr(smoother, "usable_cpus", lambda: 2)
+    two = combine_two_filters(fwd, bwd, 1e-3)
+    monkeypatch.setattr(smoother, "usable_cpus", lambda: 1)
+    one = combine_two_filters(fwd, bwd, 1e-3)
+    for a, b in ((two.R, one.R), (two.bias, one.bias), (two.P, one.P), (two.P_at, one.P_at)):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_a_warm_up_drift_at_the_still_start_raises_the_bias_noise():
