@@ -37,6 +37,7 @@ stages:
     deps:
       - stages/allan.py
       - pipeline/calib
+      - pipeline/report/allan_plot.py
       - data/flights
     params:
       - calibration
@@ -49,6 +50,9 @@ stages:
     deps:
       - stages/flow.py
       - pipeline/vision
+      - pipeline/estimation      # the AHRS gives the ground normal's prior
+      - pipeline/so3.py
+      - pipeline/report/flow_plot.py
       - data/flights
     params:
       - logs
@@ -62,6 +66,8 @@ stages:
     deps:
       - stages/fuse.py
       - pipeline/estimation
+      - pipeline/calib
+      - pipeline/so3.py
       - data/flights
       - data/flow
       - data/calib

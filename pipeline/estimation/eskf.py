@@ -103,6 +103,14 @@ class FilterConfig:
     # or turning moves it, gravity does not. 2 deg passes the vibration left in 0.1-s windows
     # (1-1.5 deg was tried: more consistent forward filter, fewer gravity updates, worse smoother).
     accel_change_gate_rad: float = np.radians(2.0)
+    # The same test over a long baseline, the mean of the last accel_change_windows_long windows (3 s):
+    # a slow manoeuvre (a multirotor pitching over at 2-5 deg/s, thrust along body z, so the specific
+    # force turns with the body) moves the short mean by less than the vibration gate allows, while
+    # its gravity updates pull the tilt a degree in a few seconds; over 3 s it has turned by more than
+    # accel_change_gate_long_rad. The mean of 30 windows carries ~1/5 of one window's vibration, and
+    # gravity held still by a good attitude estimate stays within it. 0 turns the test off.
+    accel_change_windows_long: int = 30
+    accel_change_gate_long_rad: float = np.radians(3.0)
     # Innovation-based adaptation of the measurement noise (covariance matching, Mehra 1972): the
     # normalised innovation squared per degree of freedom, averaged exponentially with these weights
     # (~20 gravity updates = 2 s, ~50 flow pairs = 2.5 s), scales the nominal noise when above 1.
@@ -644,7 +652,7 @@ def _apply_waiting(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, p
 def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1, flow_r, flow_cov, flow_ok,
          use_accel, use_flow, accel_sigma, accel_gate_g, accel_gate_rate, flow_gate, accel_every,
          flow_scale_error, flow_floor, recover_after, recover_bias, still, q_white, tilt_floor2,
-         adapt_on, adapt_w_accel, adapt_w_flow, accel_gate, accel_change_gate, adapt_cap,
+         adapt_on, adapt_w_accel, adapt_w_flow, accel_gate, accel_change_gate, adapt_cap, n_long, change_gate_long,
          cam_t, cam_up, cam_cov, cam_floor2, cam_gate, cam_hold_ns, tilt_rate_gate, cam_n_est, Rs, bs, Ps, bas):
     """``Rs`` (n, 3, 3), ``bs`` (n, 3), ``Ps`` (n, 6, 6), ``bas`` (n, 3): the outputs, allocated by the
     caller (run_filter) and every row written here. Ps holds the (attitude, gyro bias) block of the
@@ -688,7 +696,11 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
     S = np.zeros((8, 3, 3))
     H = np.zeros((3, 9))
     adapt_acc = np.array([1.0, 0.0, 0.0, 1.0])  # EMA of NIS/dof, sum of scales, count (_adapt_noise)
-    fw_ring = np.zeros((CHANGE_WINDOWS, 3))  # the last windows' specific-force directions (world frame)
+    n_ring = max(CHANGE_WINDOWS, n_long)  # n_long: 0 (off) or at least CHANGE_WINDOWS
+    fw_sum = np.zeros(3)
+    fw_sum_long = np.zeros(3)
+    fw_ring = np.zeros((n_ring, 3))  # the last windows' specific-force directions (world frame)
+    cos_change_long = np.cos(change_gate_long)
     ring_i = 0
     ring_n = 0
     cos_change_gate = np.cos(accel_change_gate)
@@ -853,15 +865,20 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
             _mv3(R, WA, fw)
             # Against the mean of the last CHANGE_WINDOWS windows: a half-second baseline sees an
             # acceleration begin or end while the vibration left in each window averages down.
+            # (fw_sum, fw_sum_long: running sums of the last CHANGE_WINDOWS and n_long directions.)
+            nr = np.sqrt(fw_sum[0] * fw_sum[0] + fw_sum[1] * fw_sum[1] + fw_sum[2] * fw_sum[2])
+            steady = ring_n >= CHANGE_WINDOWS and (fw[0] * fw_sum[0] + fw[1] * fw_sum[1] + fw[2] * fw_sum[2]) > cos_change_gate * nr
+            if n_long > 0 and ring_n >= n_long:
+                nr = np.sqrt(fw_sum_long[0] ** 2 + fw_sum_long[1] ** 2 + fw_sum_long[2] ** 2)
+                steady = steady and (fw[0] * fw_sum_long[0] + fw[1] * fw_sum_long[1]
+                                     + fw[2] * fw_sum_long[2]) > cos_change_long * nr
+            i_short = (ring_i - CHANGE_WINDOWS) % n_ring  # the directions leaving each window
+            i_long = (ring_i - n_long) % n_ring
             for i in range(3):
-                WB[i] = 0.0
-                for r in range(fw_ring.shape[0]):
-                    WB[i] += fw_ring[r, i]
-            nr = np.sqrt(WB[0] * WB[0] + WB[1] * WB[1] + WB[2] * WB[2])
-            steady = ring_n >= fw_ring.shape[0] and (fw[0] * WB[0] + fw[1] * WB[1] + fw[2] * WB[2]) > cos_change_gate * nr
-            for i in range(3):
+                fw_sum[i] += fw[i] - (fw_ring[i_short, i] if ring_n >= CHANGE_WINDOWS else 0.0)
+                fw_sum_long[i] += fw[i] - (fw_ring[i_long, i] if n_long > 0 and ring_n >= n_long else 0.0)
                 fw_ring[ring_i, i] = fw[i]
-            ring_i = (ring_i + 1) % fw_ring.shape[0]
+            ring_i = (ring_i + 1) % n_ring
             ring_n += 1
             # In motion the camera's vertical, when it has one, supersedes the specific force's (which
             # carries every acceleration); at rest the specific force is gravity itself.
@@ -954,6 +971,8 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
     ``still``: per-sample motionless mask (zero-rate updates where a whole accelerometer window is still);
     ``accel_bias0``, ``accel_bias_cov0``: the accelerometer bias's prior [m/s^2, body] (default zero and
     FilterConfig.accel_bias_sd)."""
+    if 0 < config.accel_change_windows_long < CHANGE_WINDOWS:
+        raise ValueError(f"accel_change_windows_long must be 0 or at least {CHANGE_WINDOWS}")
     if still is None or not config.use_zero_rate:
         still = np.zeros(t_ns.size, bool)
     if flow is None or not config.use_flow:
@@ -988,7 +1007,8 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         float(config.recover_bias_rad_s), np.ascontiguousarray(still, dtype=np.int64), float(noise.white**2),
         float(config.accel_tilt_floor_rad**2) if config.use_accel else 0.0, bool(config.adaptive_noise),
         float(config.adapt_weight_accel), float(config.adapt_weight_flow), float(config.accel_gate),
-        float(config.accel_change_gate_rad), float(config.adapt_cap),
+        float(config.accel_change_gate_rad), float(config.adapt_cap), int(config.accel_change_windows_long),
+        float(config.accel_change_gate_long_rad),
         np.ascontiguousarray(cam[0], dtype=np.int64), np.ascontiguousarray(cam[1], dtype=np.float64),
         np.ascontiguousarray(cam[2], dtype=np.float64), float(config.camera_tilt_floor_rad**2),
         float(config.camera_tilt_gate), int(config.camera_supersedes_gravity_s * 1e9),

@@ -193,3 +193,43 @@ def test_a_turn_in_a_hover_shows_the_accelerometer_bias_and_gravity_then_gives_t
             np.testing.assert_allclose(out.accel_bias[-1, :2], ba[:2], atol=0.015)
     assert tilt[False] > 0.4  # gravity alone reads the bias as tilt
     assert tilt[True] < 0.15, tilt
+
+
+def test_a_slow_pitch_over_with_thrust_along_body_z_is_kept_out_of_the_gravity_updates():
+    """A multirotor pitching 9 deg forward and back over 6 s (up to 4.5 deg/s), its specific force on
+    its own z axis throughout (an acceleration, not a tilt, to the accelerometer): each 0.1-s window
+    passes the norm, rate and half-second change gates, and the gravity updates pull the tilt toward
+    level. The 3-s baseline of the change test sees the specific force turn in the world frame and
+    keeps most of them out."""
+    rng = np.random.default_rng(1)
+    n = 40 * 200
+    t = (np.arange(n) * 5_000_000).astype(np.int64)
+    ts = t * 1e-9
+
+    def smooth_step(x):
+        x = np.clip(x, 0.0, 1.0)
+        return x * x * (3.0 - 2.0 * x)
+
+    pitch = np.radians(9.0) * (smooth_step((ts - 10.0) / 3.0) - smooth_step((ts - 13.0) / 3.0))
+    w = np.zeros((n, 3))
+    w[:, 1] = np.gradient(pitch, ts)
+    R = Rotation.from_euler("y", pitch[:, None])
+    gyro = w + rng.normal(0, NOISE.white * np.sqrt(200.0), (n, 3))
+    accel = np.zeros((n, 3))
+    accel[:, 2] = 9.80665 / np.cos(pitch)
+    accel += rng.normal(0, 0.02, (n, 3))
+    still = np.zeros(n, bool)
+    still[: 9 * 200] = True
+    P0 = np.diag([np.radians(0.5) ** 2] * 3 + [1e-6] * 3)
+    worst, used = {}, {}
+    for windows in (0, FilterConfig().accel_change_windows_long):
+        out = run_filter(t, gyro, accel, np.eye(3), np.zeros(3), P0, NOISE,
+                         FilterConfig(use_flow=False, accel_change_windows_long=windows), None, still)
+        up_est = np.einsum("nji,j->ni", out.R, [0.0, 0.0, 1.0])
+        up_true = R.inv().apply([0.0, 0.0, 1.0])
+        worst[windows] = np.degrees(np.arccos(np.clip(np.sum(up_est * up_true, axis=1), -1.0, 1.0))).max()
+        used[windows] = out.accel_used
+    assert FilterConfig().accel_change_windows_long == 30
+    # Measured: 0.65 deg without the long baseline, 0.36 deg with it (394 and 352 gravity updates).
+    assert worst[30] < 0.45 and worst[30] < 0.6 * worst[0], worst
+    assert used[30] < used[0] - 25, used

@@ -101,3 +101,21 @@ def test_a_log_dropped_into_data_logs_is_the_only_one_processed(repo):
 
         att = pq.read_table(repo / "data/fuse/px4flight/attitude.parquet", columns=["estimator"])
         assert "px4_ekf2" in set(att.column("estimator").to_pylist())
+
+
+def test_every_stage_depends_on_the_code_its_results_are_keyed_by():
+    """dvc.yaml's deps of each stage cover the code its per-flight key hashes (stages/*_CODE): a change
+    there (the flow stage's AHRS prior lives in pipeline/estimation) must rerun the stage under
+    `dvc repro` too, not only under the stage's own key."""
+    from stages.allan import ALLAN_CODE
+    from stages.flow import FLOW_CODE
+    from stages.fuse import FUSE_CODE
+    from stages.ingest import INGEST_CODE
+    from stages.report import REPORT_CODE
+
+    stages = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
+    for name, code in (("ingest", INGEST_CODE), ("allan", ALLAN_CODE), ("flow", FLOW_CODE), ("fuse", FUSE_CODE),
+                       ("report", REPORT_CODE)):
+        deps = set(stages[name]["deps"])
+        missing = [c for c in code if not any(c == d or c.startswith(d.rstrip("/") + "/") for d in deps)]
+        assert not missing, f"stage {name}: dvc.yaml deps lack {missing}"
