@@ -653,6 +653,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
          use_accel, use_flow, accel_sigma, accel_gate_g, accel_gate_rate, flow_gate, accel_every,
          flow_scale_error, flow_floor, recover_after, recover_bias, still, q_white, tilt_floor2,
          adapt_on, adapt_w_accel, adapt_w_flow, accel_gate, accel_change_gate, adapt_cap, n_long, change_gate_long,
+         long_span_s,
          cam_t, cam_up, cam_cov, cam_floor2, cam_gate, cam_hold_ns, tilt_rate_gate, cam_n_est, Rs, bs, Ps, bas):
     """``Rs`` (n, 3, 3), ``bs`` (n, 3), ``Ps`` (n, 6, 6), ``bas`` (n, 3): the outputs, allocated by the
     caller (run_filter) and every row written here. Ps holds the (attitude, gyro bias) block of the
@@ -700,7 +701,6 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
     fw_sum = np.zeros(3)
     fw_sum_long = np.zeros(3)
     fw_ring = np.zeros((n_ring, 3))  # the last windows' specific-force directions (world frame)
-    cos_change_long = np.cos(change_gate_long)
     ring_i = 0
     ring_n = 0
     cos_change_gate = np.cos(accel_change_gate)
@@ -869,9 +869,15 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
             nr = np.sqrt(fw_sum[0] * fw_sum[0] + fw_sum[1] * fw_sum[1] + fw_sum[2] * fw_sum[2])
             steady = ring_n >= CHANGE_WINDOWS and (fw[0] * fw_sum[0] + fw[1] * fw_sum[1] + fw[2] * fw_sum[2]) > cos_change_gate * nr
             if n_long > 0 and ring_n >= n_long:
+                # Gravity, too, moves in the world frame as the attitude drifts with the gyro bias's
+                # error: over the baseline by up to 3 sigma_b T, which the gate allows on top (nothing
+                # for a bias held by the flow; degrees for a drifting bias without it, whose gravity
+                # updates must not be refused).
+                sb = np.sqrt(max(P[3, 3], P[4, 4], P[5, 5]))
+                cos_long = np.cos(min(change_gate_long + 3.0 * sb * long_span_s, np.pi))
                 nr = np.sqrt(fw_sum_long[0] ** 2 + fw_sum_long[1] ** 2 + fw_sum_long[2] ** 2)
                 steady = steady and (fw[0] * fw_sum_long[0] + fw[1] * fw_sum_long[1]
-                                     + fw[2] * fw_sum_long[2]) > cos_change_long * nr
+                                     + fw[2] * fw_sum_long[2]) > cos_long * nr
             i_short = (ring_i - CHANGE_WINDOWS) % n_ring  # the directions leaving each window
             i_long = (ring_i - n_long) % n_ring
             for i in range(3):
@@ -1008,7 +1014,7 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         float(config.accel_tilt_floor_rad**2) if config.use_accel else 0.0, bool(config.adaptive_noise),
         float(config.adapt_weight_accel), float(config.adapt_weight_flow), float(config.accel_gate),
         float(config.accel_change_gate_rad), float(config.adapt_cap), int(config.accel_change_windows_long),
-        float(config.accel_change_gate_long_rad),
+        float(config.accel_change_gate_long_rad), float(config.accel_change_windows_long * config.accel_window_s),
         np.ascontiguousarray(cam[0], dtype=np.int64), np.ascontiguousarray(cam[1], dtype=np.float64),
         np.ascontiguousarray(cam[2], dtype=np.float64), float(config.camera_tilt_floor_rad**2),
         float(config.camera_tilt_gate), int(config.camera_supersedes_gravity_s * 1e9),
