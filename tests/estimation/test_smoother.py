@@ -230,6 +230,6 @@ def test_a_slow_pitch_over_with_thrust_along_body_z_is_kept_out_of_the_gravity_u
         worst[windows] = np.degrees(np.arccos(np.clip(np.sum(up_est * up_true, axis=1), -1.0, 1.0))).max()
         used[windows] = out.accel_used
     assert FilterConfig().accel_change_windows_long == 30
-    # Measured: 0.65 deg without the long baseline, 0.36 deg with it (394 and 352 gravity updates).
+    # Measured: 0.65 deg without the long baseline, 0.38 deg with it (394 and 353 gravity updates).
     assert worst[30] < 0.45 and worst[30] < 0.6 * worst[0], worst
     assert used[30] < used[0] - 25, used
