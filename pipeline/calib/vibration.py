@@ -51,6 +51,18 @@ def moving_runs(mask: np.ndarray, min_length: int) -> list[tuple[int, int]]:
     return list(zip(starts[keep].tolist(), stops[keep].tolist()))
 
 
+def detrend_linear(frames: np.ndarray) -> np.ndarray:
+    """Each frame (axis 1 of a (count, n, axes) stack) less its least-squares line, as
+    ``scipy.signal.detrend(frames, axis=1, type="linear")``. Written out because importing
+    scipy.signal takes ~1.2 s (it pulls in scipy.stats), paid by every flow and fuse process whose
+    filter setup measures the in-flight noise; the line is two sums a frame (centred abscissa:
+    intercept = mean, slope = sum(t x) / sum(t^2))."""
+    n = frames.shape[1]
+    t = np.arange(n) - 0.5 * (n - 1)
+    slope = np.einsum("n,knj->kj", t, frames) / float(t @ t)
+    return frames - frames.mean(axis=1, keepdims=True) - t[None, :, None] * slope[:, None, :]
+
+
 def gyro_white_in_motion(t_ns: np.ndarray, gyro: np.ndarray, moving: np.ndarray) -> MotionNoise | None:
     """The white-noise density N of each gyro axis while ``moving`` (a per-sample mask), from the
     median spectrum floor in BAND (see the module's docstring); None with too few moving frames."""
@@ -69,11 +81,7 @@ def gyro_white_in_motion(t_ns: np.ndarray, gyro: np.ndarray, moving: np.ndarray)
         frames[i:i + k] = gyro[a:a + k * nper].reshape(k, nper, 3)
         i += k
     win = np.hanning(nper)
-    # scipy.signal takes ~1 s to import (it pulls in scipy.stats): imported here, not by every
-    # process that imports the estimators (the flow stage uses only their AHRS).
-    from scipy.signal import detrend
-
-    x = detrend(frames, axis=1, type="linear") * win[None, :, None]
+    x = detrend_linear(frames) * win[None, :, None]
     spec = np.abs(np.fft.rfft(x, axis=1)) ** 2 * (2.0 / (fs * float(win @ win)))  # one-sided PSD per frame
     freq = np.fft.rfftfreq(nper, 1.0 / fs)
     band = (freq >= BAND[0] * fs) & (freq <= BAND[1] * fs)

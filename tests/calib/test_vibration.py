@@ -41,3 +41,13 @@ def test_moving_runs_keeps_the_long_runs():
     m = np.array([1, 1, 0, 1, 1, 1, 0, 0, 1, 1, 1, 1], bool)
     assert moving_runs(m, 3) == [(3, 6), (8, 12)]
     assert moving_runs(np.zeros(5, bool), 1) == []
+
+
+def test_the_linear_detrend_is_scipys():
+    from scipy.signal import detrend
+
+    from pipeline.calib.vibration import detrend_linear
+
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(40, 256, 3)) + rng.normal(size=(40, 1, 3)) * np.linspace(-2.0, 5.0, 256)[None, :, None] + 7.0
+    np.testing.assert_allclose(detrend_linear(x), detrend(x, axis=1, type="linear"), atol=1e-12)
