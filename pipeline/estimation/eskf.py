@@ -107,8 +107,10 @@ class FilterConfig:
     # a slow manoeuvre (a multirotor pitching over at 2-5 deg/s, thrust along body z, so the specific
     # force turns with the body) moves the short mean by less than the vibration gate allows, while
     # its gravity updates pull the tilt a degree in a few seconds; over 3 s it has turned by more than
-    # accel_change_gate_long_rad. The mean of 30 windows carries ~1/5 of one window's vibration, and
-    # gravity held still by a good attitude estimate stays within it. 0 turns the test off.
+    # accel_change_gate_long_rad. The mean of 30 windows carries ~1/5 of one window's vibration; the
+    # gate is widened by 3 sigma_b T, what the gyro bias's uncertainty lets gravity drift over the
+    # baseline (a gravity-only AHRS with a drifting bias would refuse its gravity otherwise).
+    # 0 turns the test off; the flow stage's AHRS prior (fuse.ahrs_attitude) uses it too.
     accel_change_windows_long: int = 30
     accel_change_gate_long_rad: float = np.radians(3.0)
     # Innovation-based adaptation of the measurement noise (covariance matching, Mehra 1972): the
