@@ -294,7 +294,7 @@ def _update(R, v, b, ba, P, y, o, rm, consider, no_heading, K, X):
     dx = np.empty(NX)
     for r in range(NX):
         dx[r] = K[r, 0] * y[0] + K[r, 1] * y[1] + K[r, 2] * y[2]
-    _rotate_by(R, dx[0:3])
+    _rotate_by(R, dx[0], dx[1], dx[2])
     for i in range(3):
         v[i] += dx[3 + i]
         b[i] += dx[6 + i]

@@ -422,12 +422,32 @@ def _quad3(y, Si):
 
 
 @numba.njit(cache=True)
-def _rotate_by(R, dtheta):
-    """R <- R exp([dtheta]x), in place (an error-state correction folded into the attitude)."""
-    dR = np.empty((3, 3))
-    Jr = np.empty((3, 3))
-    _exp_jr_into(dtheta, dR, Jr)
-    _mm3(R.copy(), dR, R)
+def _rotate_by(R, x, y, z):
+    """R <- R exp([(x, y, z)]x), in place (an error-state correction folded into the attitude). Scalars,
+    no scratch arrays: each update paid three allocations here (~35 ns each, 36 000 flow pairs and
+    ~7000 gravity updates in 30 min). The same arithmetic as _exp_jr_into's exp and _mm3."""
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-4:
+        a = 1.0 - th2 / 6.0 * (1.0 - th2 / 20.0 * (1.0 - th2 / 42.0 * (1.0 - th2 / 72.0)))
+        bb = 0.5 * (1.0 - th2 / 12.0 * (1.0 - th2 / 30.0 * (1.0 - th2 / 56.0 * (1.0 - th2 / 90.0))))
+    else:
+        th = np.sqrt(th2)
+        a = np.sin(th) / th
+        bb = (1.0 - np.cos(th)) / th2
+    d00 = 1.0 + a * 0.0 + bb * (x * x - th2)
+    d11 = 1.0 + a * 0.0 + bb * (y * y - th2)
+    d22 = 1.0 + a * 0.0 + bb * (z * z - th2)
+    d01 = 0.0 + a * -z + bb * (x * y)
+    d02 = 0.0 + a * y + bb * (x * z)
+    d10 = 0.0 + a * z + bb * (y * x)
+    d12 = 0.0 + a * -x + bb * (y * z)
+    d20 = 0.0 + a * -y + bb * (z * x)
+    d21 = 0.0 + a * x + bb * (z * y)
+    for r in range(3):
+        r0, r1, r2 = R[r, 0], R[r, 1], R[r, 2]
+        R[r, 0] = r0 * d00 + r1 * d10 + r2 * d20
+        R[r, 1] = r0 * d01 + r1 * d11 + r2 * d21
+        R[r, 2] = r0 * d02 + r1 * d12 + r2 * d22
 
 
 @numba.njit(cache=True)
@@ -435,16 +455,20 @@ def _vertical_measurement(R, R_meas, d, H):
     """A measured direction of world up ``d`` (body frame, when the attitude was ``R_meas``) carried
     into the current body frame, fb = R^T R_meas d, its prediction h = R^T e_z, and H's attitude
     block [h]x (the rest of H zeroed); returns (R^T R_meas, fb, h). Gravity's and the camera's."""
-    Rrel = np.empty((3, 3))
+    Rrel, fb, h = np.empty((3, 3)), np.empty(3), np.empty(3)
+    _vertical_measurement_into(R, R_meas, d, H, Rrel, fb, h)
+    return Rrel, fb, h
+
+
+@numba.njit(cache=True)
+def _vertical_measurement_into(R, R_meas, d, H, Rrel, fb, h):
+    """_vertical_measurement written into Rrel (3, 3), fb (3) and h (3)."""
     _mTm3(R, R_meas, Rrel)
-    fb = np.empty(3)
     _mv3(Rrel, d, fb)
-    h = np.empty(3)
     for i in range(3):
         h[i] = R[2, i]
     H[:, :] = 0.0
     H[0, 1], H[0, 2], H[1, 0], H[1, 2], H[2, 0], H[2, 1] = -h[2], h[1], h[2], -h[0], -h[1], h[0]
-    return Rrel, fb, h
 
 
 @numba.njit(cache=True, inline="always")
@@ -452,14 +476,20 @@ def _correct(R, b, C, Si, y, K, n_est):
     """The gain's first ``n_est`` rows K = C Si (the others left as they are) and the state corrected
     by K y: the attitude rotated, both biases (``b``: gyro, accel) added to."""
     nx = C.shape[0]
-    dx = np.zeros(nx)
+    d0 = d1 = d2 = 0.0
     for r in range(n_est):
         for c in range(3):
             K[r, c] = C[r, 0] * Si[0, c] + C[r, 1] * Si[1, c] + C[r, 2] * Si[2, c]
-        dx[r] = K[r, 0] * y[0] + K[r, 1] * y[1] + K[r, 2] * y[2]
-    _rotate_by(R, dx[0:3])
-    for i in range(nx - 3):
-        b[i] += dx[3 + i]
+        v = K[r, 0] * y[0] + K[r, 1] * y[1] + K[r, 2] * y[2]
+        if r == 0:
+            d0 = v
+        elif r == 1:
+            d1 = v
+        elif r == 2:
+            d2 = v
+        else:
+            b[r - 3] += v  # both biases (the states past n_est are considered: not corrected)
+    _rotate_by(R, d0, d1, d2)
 
 
 @numba.njit(cache=True)
@@ -469,12 +499,17 @@ def _apply(R, b, P, y, C, Sy, gate):
     returns (used, d2). Rejected (nothing changed) when y^T Sy^-1 y > gate. In place, never returned:
     in numba every array reassigned in a loop costs reference counting at each iteration. Written out in loops: at 20 flow pairs a second, small BLAS/LAPACK calls
     cost more than the rest of the filter."""
-    Si = _inv3(Sy, np.empty((3, 3)))
+    return _apply_into(R, b, P, y, C, Sy, gate, np.empty((3, 3)), np.empty((P.shape[0], 3)))
+
+
+@numba.njit(cache=True)
+def _apply_into(R, b, P, y, C, Sy, gate, Si, K):
+    """_apply with its scratch (Si (3, 3), K (nx, 3)) given: the flow pairs' hot path allocates none."""
+    _inv3(Sy, Si)
     d2 = _quad3(y, Si)
     if d2 > gate:
         return False, d2
     nx = P.shape[0]
-    K = np.empty((nx, 3))
     _correct(R, b, C, Si, y, K, nx)
     for r in range(nx):
         for c in range(r, nx):
@@ -583,23 +618,31 @@ def _apply_camera_tilt(R, b, P, up, cov, R_meas, H, floor2, gate, n_est):
 
 @numba.njit(cache=True)
 def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, accel_sigma, H, tilt_floor2,
-                   adapt, adapt_on, adapt_weight, accel_gate, adapt_cap):
+                   adapt, adapt_on, adapt_weight, accel_gate, adapt_cap, M3, V3, C9, K9):
     """The zero-rate and gravity measurements that waited for the open flow pair to close.
-    ``adapt`` holds [EMA of the gravity NIS per dof, sum of scales, updates] (_adapt_noise)."""
-    zr = np.eye(3)
+    ``adapt`` holds [EMA of the gravity NIS per dof, sum of scales, updates] (_adapt_noise).
+    ``M3`` (4, 3, 3), ``V3`` (4, 3), ``C9``, ``K9`` (9, 3): scratch (a gravity window's update made a
+    dozen small allocations, ~35 ns each)."""
+    zr, S0, Si, Rrel = M3[0], M3[1], M3[2], M3[3]
+    y, fb, h, u = V3[0], V3[1], V3[2], V3[3]
     if pend_zr:
         H[:, :] = 0.0
         for i in range(3):
             H[i, 3 + i] = 1.0
-            zr[i, i] = zr_var
-        _update(R, b, P, pend_w - b[0:3], H, zr, 1e9)
+            for j in range(3):
+                zr[i, j] = zr_var if i == j else 0.0
+            y[i] = pend_w[i] - b[i]
+        _gain_terms(P, H, zr, C9, S0)
+        _apply_into(R, b, P, y, C9, S0, 1e9, Si, K9)
     used = False
     if pend_acc:
         # The specific force's direction, its accelerometer bias removed, in the current body frame.
-        fa = pend_f - b[3:6]
-        fa_n = np.sqrt(fa[0] * fa[0] + fa[1] * fa[1] + fa[2] * fa[2])
-        u = fa / fa_n
-        Rrel, fb, h = _vertical_measurement(R, R_pend, u, H)
+        for i in range(3):
+            u[i] = pend_f[i] - b[3 + i]
+        fa_n = np.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
+        for i in range(3):
+            u[i] = u[i] / fa_n
+        _vertical_measurement_into(R, R_pend, u, H, Rrel, fb, h)
         # A bias error dba left in f moves its direction by (I - u u^T) dba / |f| (in the body frame of
         # the measurement, rotated to now).
         for r in range(3):
@@ -608,20 +651,24 @@ def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, a
                 for k in range(3):
                     v -= Rrel[r, k] * u[k] * u[c]
                 H[r, 6 + c] = v / fa_n
-        y = fb - h
-        C = np.empty((P.shape[0], 3))
-        S0 = np.empty((3, 3))
-        _gain_terms(P, H, np.zeros((3, 3)), C, S0)
+        for i in range(3):
+            y[i] = fb[i] - h[i]
+            for j in range(3):
+                zr[i, j] = 0.0  # the gravity's noise is added below (S0's diagonal)
+        _gain_terms(P, H, zr, C9, S0)
         scale = 1.0
         if adapt_on:
-            d2n = _quad3(y, _inv3(S0 + np.eye(3) * accel_sigma**2, np.empty((3, 3))))
+            for i in range(3):
+                for j in range(3):
+                    zr[i, j] = S0[i, j] + (accel_sigma**2 if i == j else 0.0)
+            d2n = _quad3(y, _inv3(zr, Si))
             # Huber: an innovation beyond HUBER_K sigma is down-weighted in proportion (its noise
             # inflated by |r| / k), so the onset of an acceleration cannot kick the bias before the
             # average has caught up.
             scale = _adapt_noise(adapt, d2n, 2.0, adapt_weight, HUBER_K, adapt_cap)
         for i in range(3):
             S0[i, i] += scale * accel_sigma**2
-        used, d2 = _apply(R, b, P, y, C, S0, accel_gate)
+        used, d2 = _apply_into(R, b, P, y, C9, S0, accel_gate, Si, K9)
         if used:
             _tilt_floor(R, P, tilt_floor2)
     return used
@@ -630,13 +677,13 @@ def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, a
 @numba.njit(cache=True)
 def _apply_waiting(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, pend_cam, cam_f, cam_C, R_pend_cam,
                    accel_sigma, H, tilt_floor2, adapt, adapt_on, adapt_weight, accel_gate, adapt_cap, cam_floor2,
-                   cam_gate, cam_n_est, counts, updates, k, t_now, last_cam):
+                   cam_gate, cam_n_est, counts, updates, k, t_now, last_cam, M3, V3, C9, K9):
     """Every measurement that waited (zero rate, gravity, camera tilt), applied now that no flow pair
     is open; ``counts`` (zero rate, gravity used, camera used, camera rejected) and ``updates[k]`` are
     updated in place, and R, b, P. Returns the time of the last camera tilt update."""
     if pend_acc or pend_zr:
         used = _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, accel_sigma, H,
-                              tilt_floor2, adapt, adapt_on, adapt_weight, accel_gate, adapt_cap)
+                              tilt_floor2, adapt, adapt_on, adapt_weight, accel_gate, adapt_cap, M3, V3, C9, K9)
         counts[0] += pend_zr
         counts[1] += used
         updates[k] |= (1 if used else 0) | (4 if pend_zr else 0)
@@ -714,6 +761,12 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
     FSi = np.zeros((3, 3))
     FS = np.zeros((3, 3))
     FC = np.zeros((9, 3))
+    FSi2 = np.zeros((3, 3))  # _apply_into's scratch
+    GM3 = np.zeros((4, 3, 3))  # _apply_pending's scratch
+    GV3 = np.zeros((4, 3))
+    GC9 = np.zeros((9, 3))
+    GK9 = np.zeros((9, 3))
+    FK = np.zeros((9, 3))
     FRm = np.zeros((3, 3))  # the pair's measurement noise
     fy = np.zeros(3)  # the pair's innovation
     facc = np.zeros(3)  # a gravity window's mean specific force
@@ -804,7 +857,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
                         for r in range(3):
                             for c in range(3):
                                 FS[r, c] += (scale - 1.0) * FRm[r, c]
-                    used, d2 = _apply(R, b, P, fy, FC, FS, flow_gate)
+                    used, d2 = _apply_into(R, b, P, fy, FC, FS, flow_gate, FSi2, FK)
                     if used:
                         n_flow_used += 1
                         updates[k + 1] |= 8
@@ -821,7 +874,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
                 last_cam = _apply_waiting(
                     R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend, pend_cam, cam_f, cam_C,
                     R_pend_cam, accel_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate, adapt_cap,
-                    cam_floor2, cam_gate, cam_n_est, counts, updates, k + 1, t_evt, last_cam)
+                    cam_floor2, cam_gate, cam_n_est, counts, updates, k + 1, t_evt, last_cam, GM3, GV3, GC9, GK9)
                 pend_acc = pend_zr = pend_cam = False
             else:
                 R_clone[:, :] = R
@@ -918,7 +971,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
             last_cam = _apply_waiting(
                 R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend, pend_cam, cam_f, cam_C, R_pend_cam,
                 accel_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate, adapt_cap, cam_floor2,
-                cam_gate, cam_n_est, counts, updates, k + 1, tb, last_cam)
+                cam_gate, cam_n_est, counts, updates, k + 1, tb, last_cam, GM3, GV3, GC9, GK9)
             pend_acc = pend_zr = pend_cam = False
         for r in range(3):
             for c in range(3):

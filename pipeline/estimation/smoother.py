@@ -101,7 +101,8 @@ def run_backward(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R_end: n
                      reverse_flow(flow), None if still is None else still[::-1], accel_bias0, accel_bias_cov0)
     # Per-epoch covariances reverse with their index (sample k keeps its own): no per-sample copy.
     P_at = None if res.P_at is None else (res.P.shape[0] - 1 - res.P_at[::-1]).astype(np.int32)
-    return FilterOutput(res.R[::-1].copy(), -res.bias[::-1], _reversed_negated_bias(res.P), res.flow_used,
+    # R in forward order as a reversed view (a 26-MB copy on 30 min saved; the combination reads it as is).
+    return FilterOutput(res.R[::-1], -res.bias[::-1], _reversed_negated_bias(res.P), res.flow_used,
                         res.flow_rejected, res.accel_used, res.zero_rate_used, res.accel_noise_scale,
                         res.flow_noise_scale, camera_tilt_used=res.camera_tilt_used,
                         camera_tilt_rejected=res.camera_tilt_rejected,
@@ -341,7 +342,7 @@ def combine_two_filters(fwd: FilterOutput, bwd: FilterOutput, tilt_floor_rad: fl
     R = np.empty((n, 3, 3))
     bias = np.empty((n, 3))
     P = np.empty((int(seg[-1]) + 1 if n else 0, 6, 6))
-    args = (c(fwd.R), c(fwd.bias), c(fwd.P), f_at, c(bwd.R), c(bwd.bias), c(bwd.P), b_at, seg)
+    args = (c(fwd.R), c(fwd.bias), c(fwd.P), f_at, np.asarray(bwd.R, dtype=float), c(bwd.bias), c(bwd.P), b_at, seg)
     opts = (float(tilt_floor_rad**2), bool(keep_forward_heading), float(UNKNOWN_HEADING_VAR), R, bias, P)
     # Two ranges split at a segment's start on two threads (results identical to one range).
     later = np.flatnonzero(new[n // 2:])
