@@ -421,19 +421,25 @@ def _quad3(y, Si):
     return v
 
 
+@numba.njit(cache=True, inline="always")
+def exp_coefficients(th2):
+    """Rodrigues' sin(th) / th and (1 - cos th) / th^2 for th^2 = |v|^2: exp([v]x) = I + a [v]x + b [v]x^2.
+    Taylor series to th^8 below th^2 = 1e-4 (terms beyond < 1e-24), as _exp_jr_into's."""
+    if th2 < 1e-4:
+        a = 1.0 - th2 / 6.0 * (1.0 - th2 / 20.0 * (1.0 - th2 / 42.0 * (1.0 - th2 / 72.0)))
+        b = 0.5 * (1.0 - th2 / 12.0 * (1.0 - th2 / 30.0 * (1.0 - th2 / 56.0 * (1.0 - th2 / 90.0))))
+        return a, b
+    th = np.sqrt(th2)
+    return np.sin(th) / th, (1.0 - np.cos(th)) / th2
+
+
 @numba.njit(cache=True)
 def _rotate_by(R, x, y, z):
     """R <- R exp([(x, y, z)]x), in place (an error-state correction folded into the attitude). Scalars,
     no scratch arrays: each update paid three allocations here (~35 ns each, 36 000 flow pairs and
     ~7000 gravity updates in 30 min). The same arithmetic as _exp_jr_into's exp and _mm3."""
     th2 = x * x + y * y + z * z
-    if th2 < 1e-4:
-        a = 1.0 - th2 / 6.0 * (1.0 - th2 / 20.0 * (1.0 - th2 / 42.0 * (1.0 - th2 / 72.0)))
-        bb = 0.5 * (1.0 - th2 / 12.0 * (1.0 - th2 / 30.0 * (1.0 - th2 / 56.0 * (1.0 - th2 / 90.0))))
-    else:
-        th = np.sqrt(th2)
-        a = np.sin(th) / th
-        bb = (1.0 - np.cos(th)) / th2
+    a, bb = exp_coefficients(th2)
     d00 = 1.0 + a * 0.0 + bb * (x * x - th2)
     d11 = 1.0 + a * 0.0 + bb * (y * y - th2)
     d22 = 1.0 + a * 0.0 + bb * (z * z - th2)

@@ -30,7 +30,7 @@ import numba
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, _tilt_floor, run_filter
+from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, _tilt_floor, exp_coefficients, run_filter
 from pipeline.executor import usable_cpus
 
 
@@ -252,13 +252,7 @@ def _combine_range(Rf, bf, Pf, f_at, Rb, bb, Pb_in, b_at, seg, k0, k1, tilt_floo
         # R = Rf Exp(dx[0:3]) (Rodrigues).
         x, y, zz = dx[0], dx[1], dx[2]
         th2 = x * x + y * y + zz * zz
-        if th2 < 1e-4:  # Taylor series to th^8, as eskf._exp_jr_into
-            a = 1.0 - th2 / 6.0 * (1.0 - th2 / 20.0 * (1.0 - th2 / 42.0 * (1.0 - th2 / 72.0)))
-            bq = 0.5 * (1.0 - th2 / 12.0 * (1.0 - th2 / 30.0 * (1.0 - th2 / 56.0 * (1.0 - th2 / 90.0))))
-        else:
-            th = np.sqrt(th2)
-            a = np.sin(th) / th
-            bq = (1.0 - np.cos(th)) / th2
+        a, bq = exp_coefficients(th2)
         dR[0, 0] = 1.0 + bq * (x * x - th2)
         dR[1, 1] = 1.0 + bq * (y * y - th2)
         dR[2, 2] = 1.0 + bq * (zz * zz - th2)
