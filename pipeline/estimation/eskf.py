@@ -252,16 +252,13 @@ def _gain_terms(P, H, Rm, C, Sy):
 def _exp_jr_into(v, dR, Jr):
     """Rodrigues' exp and the right Jacobian of v, written into dR and Jr (no allocation)."""
     th2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+    a, bb = exp_coefficients(th2)
     if th2 < 1e-4:
-        # Taylor series to th^8 (next terms < 1e-24 here): an IMU step's rotation is this small, and
-        # sqrt, sin and cos were a third of a gyro-only step's time.
-        a = 1.0 - th2 / 6.0 * (1.0 - th2 / 20.0 * (1.0 - th2 / 42.0 * (1.0 - th2 / 72.0)))
-        bb = 0.5 * (1.0 - th2 / 12.0 * (1.0 - th2 / 30.0 * (1.0 - th2 / 56.0 * (1.0 - th2 / 90.0))))
+        # Taylor series to th^8 (next terms < 1e-24 here), as exp_coefficients': an IMU step's
+        # rotation is this small, and sqrt, sin and cos were a third of a gyro-only step's time.
         c = (1.0 - th2 / 20.0 * (1.0 - th2 / 42.0 * (1.0 - th2 / 72.0 * (1.0 - th2 / 110.0)))) / 6.0
     else:
         th = np.sqrt(th2)
-        a = np.sin(th) / th
-        bb = (1.0 - np.cos(th)) / th2
         c = (th - np.sin(th)) / (th2 * th)
     x, y, z = v[0], v[1], v[2]
     K = ((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0))  # skew(v); K^2 = v v^T - th2 I
@@ -424,7 +421,8 @@ def _quad3(y, Si):
 @numba.njit(cache=True, inline="always")
 def exp_coefficients(th2):
     """Rodrigues' sin(th) / th and (1 - cos th) / th^2 for th^2 = |v|^2: exp([v]x) = I + a [v]x + b [v]x^2.
-    Taylor series to th^8 below th^2 = 1e-4 (terms beyond < 1e-24), as _exp_jr_into's."""
+    Taylor series to th^8 below th^2 = 1e-4 (terms beyond < 1e-24). _exp_jr_into, _rotate_by and the
+    smoother's combination take them from here."""
     if th2 < 1e-4:
         a = 1.0 - th2 / 6.0 * (1.0 - th2 / 20.0 * (1.0 - th2 / 42.0 * (1.0 - th2 / 72.0)))
         b = 0.5 * (1.0 - th2 / 12.0 * (1.0 - th2 / 30.0 * (1.0 - th2 / 56.0 * (1.0 - th2 / 90.0))))
@@ -551,15 +549,6 @@ def _apply_estimating(R, b, P, y, C, Sy, gate, n_est):
             P[r, c] = v
             P[c, r] = v
     return True, d2
-
-
-@numba.njit(cache=True)
-def _update(R, b, P, y, H, Rm, gate):
-    """Standard update for a measurement linear in the error state (H: 3 x 9)."""
-    C = np.empty((P.shape[0], 3))
-    Sy = np.empty((3, 3))
-    _gain_terms(P, H, Rm, C, Sy)
-    return _apply(R, b, P, y, C, Sy, gate)
 
 
 @numba.njit(cache=True)
