@@ -130,8 +130,8 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
     # flow.parquet on 2 cores and on 64 (only the number of threads working through them differs).
     n_spans = max(1, int(np.ceil((n_frames - 1) / SPAN_FRAMES)))
     workers = min(workers or usable_cpus(), n_spans)
-    # The vignetting once for the flight, over its first moving frames (tracking only: ~2 % of the
-    # stage), so that every span is flattened from its first frame.
+    # The vignetting once for the flight, over its first moving frames (tracking only; 3.8 s of the
+    # demo's 26 s on one core), so that every span is flattened from its first frame.
     vignetting = measure_vignetting(iter_frames(frames_path, []), model, gyro, cfg)
     if n_spans == 1:
         res = compute_flow(iter_frames(frames_path, undecodable), model, gyro, cfg, progress=progress, tilt=tilt,
