@@ -2,9 +2,12 @@
 
 A quaternion ``q`` rotates body -> world: ``v_world = q * v_body * conj(q)``; the matching matrix
 ``R = quat_to_matrix(q)`` has the body axes as its columns expressed in the world frame.
-Conversions to and from matrices and rotation vectors go through scipy's ``Rotation``
-(a well-kept implementation, scalar-first order); products and the gyro integrator are written
-here because they must also run inside numba loops.
+Most conversions go through scipy's ``Rotation`` (a well-kept implementation, scalar-first order);
+products and the gyro integrator are written here because they must also run inside numba loops.
+Matrices to quaternions and rotation vectors, and the shortest arc between two directions, are
+written out too (equal to scipy's to rounding; tests/test_so3.py): the flow stage needs only these,
+and importing scipy.spatial cost its process 0.43 s of the ~25 s that `flightfuse flow` is timed
+against the plain OpenCV loop in.
 """
 
 from __future__ import annotations
@@ -52,9 +55,32 @@ def quat_conjugate(q: np.ndarray) -> np.ndarray:
 
 
 def quat_from_matrix(R: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) to quaternions (..., 4), w >= 0."""
+    """Rotation matrices (..., 3, 3) to quaternions (..., 4), w >= 0.
+
+    Shepperd's method, as scipy's ``Rotation.from_matrix``: the quaternion is built from the largest
+    of 1 + trace and the diagonal's 1 + 2 R_ii - trace (never dividing by a small number), then
+    normalised (so a matrix a little off orthonormal gives the nearest unit quaternion's direction)."""
     R = np.asarray(R, dtype=np.float64)
-    q = _scipy_rotation().from_matrix(R.reshape(-1, 3, 3)).as_quat(scalar_first=True)
+    M = R.reshape(-1, 3, 3)
+    tr = M[:, 0, 0] + M[:, 1, 1] + M[:, 2, 2]
+    d = np.stack([M[:, 0, 0], M[:, 1, 1], M[:, 2, 2], tr], axis=1)
+    k = np.argmax(d, axis=1)
+    q = np.empty((M.shape[0], 4))  # x, y, z, w while it is built
+    for i in range(3):
+        j, m = (i + 1) % 3, (i + 2) % 3
+        s_ = k == i
+        Ms = M[s_]
+        q[s_, i] = 1.0 - tr[s_] + 2.0 * Ms[:, i, i]
+        q[s_, j] = Ms[:, j, i] + Ms[:, i, j]
+        q[s_, m] = Ms[:, m, i] + Ms[:, i, m]
+        q[s_, 3] = Ms[:, m, j] - Ms[:, j, m]
+    s_ = k == 3
+    Ms = M[s_]
+    q[s_, 0] = Ms[:, 2, 1] - Ms[:, 1, 2]
+    q[s_, 1] = Ms[:, 0, 2] - Ms[:, 2, 0]
+    q[s_, 2] = Ms[:, 1, 0] - Ms[:, 0, 1]
+    q[s_, 3] = 1.0 + tr[s_]
+    q = q[:, [3, 0, 1, 2]]
     return quat_normalize(q.reshape(R.shape[:-2] + (4,)))
 
 
@@ -83,16 +109,39 @@ def quat_from_rotvec(v: np.ndarray) -> np.ndarray:
 
 
 def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
-    """Logarithm map: quaternions (..., 4) to rotation vectors (..., 3) [rad], angle in [0, pi]."""
+    """Logarithm map: quaternions (..., 4) to rotation vectors (..., 3) [rad], angle in [0, pi].
+    As scipy's ``as_rotvec``: the sign made w >= 0, angle 2 atan2(|v|, w), and below 1e-3 rad the
+    series of angle / sin(angle / 2)."""
     q = np.asarray(q, dtype=np.float64)
-    v = _scipy_rotation().from_quat(q.reshape(-1, 4), scalar_first=True).as_rotvec()
-    return v.reshape(q.shape[:-1] + (3,))
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    q = np.where(q[..., :1] < 0.0, -q, q)
+    v = q[..., 1:]
+    angle = 2.0 * np.arctan2(np.linalg.norm(v, axis=-1), q[..., 0])
+    small = angle <= 1e-3
+    a2 = angle * angle
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.where(small, 2.0 + a2 / 12.0 + 7.0 * a2 * a2 / 2880.0, angle / np.sin(angle / 2.0))
+    return scale[..., None] * v
 
 
 def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) to rotation vectors (..., 3)."""
-    R = np.asarray(R, dtype=np.float64)
-    return _scipy_rotation().from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(R.shape[:-2] + (3,))
+    return quat_to_rotvec(quat_from_matrix(R))
+
+
+def shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation (3, 3) that turns direction ``b`` onto direction ``a`` (scipy's
+    ``Rotation.align_vectors([a], [b])`` for one pair): about b x a, by the angle between them."""
+    a = np.asarray(a, dtype=np.float64) / np.linalg.norm(a)
+    b = np.asarray(b, dtype=np.float64) / np.linalg.norm(b)
+    v = np.cross(b, a)
+    c = float(b @ a)
+    if c < -1.0 + 1e-12:  # opposite: any axis across b, half a turn
+        axis = np.cross(b, np.eye(3)[int(np.argmin(np.abs(b)))])
+        axis /= np.linalg.norm(axis)
+        return 2.0 * np.outer(axis, axis) - np.eye(3)
+    V = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return np.eye(3) + V + V @ V / (1.0 + c)
 
 
 def quat_angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -19,7 +19,7 @@ from pipeline.executor import usable_cpus
 from pipeline.report.flow_plot import plot_flow_quality
 from pipeline.tables import atomic_path, write_table
 from pipeline.vision.decode import to_gray
-from pipeline.vision.flow import CameraModel, FlowConfig, compute_flow, finish_flow, measure_pairs, measure_vignetting
+from pipeline.vision.flow import CameraModel, FlowConfig, finish_flow, measure_first_pass, measure_pairs
 from pipeline.vision.gyro_prior import GyroAttitude, TiltPrior, initial_tilt, static_bias
 from stages.common import file_digest, flight_key, flight_logs, is_current, load_params, prune, run_flights, run_stage, write_key
 
@@ -47,8 +47,10 @@ def keyframe_columns(kf: dict) -> dict:
                    "residual_px": kf["residual_px"]}
 
 
-def iter_frames(path: Path, undecodable: list[int], span: tuple[int, int] | None = None):
-    """Decoded frames of frames.parquet, all or rows ``span[0]..span[1]`` (inclusive), streamed."""
+def iter_frames(path: Path, undecodable: list[int], span: tuple[int, int] | None = None,
+                rows: list[int] | None = None):
+    """Decoded frames of frames.parquet, all or rows ``span[0]..span[1]`` (inclusive), streamed. The
+    row indices of undecodable frames go to ``undecodable``, those yielded to ``rows`` (if given)."""
     # pre_buffer=False: with pyarrow's default read-ahead, iterating a multi-GB frames file keeps
     # every buffered column chunk alive (measured: 1.1 GB RSS for 12 000 JPEG frames; 190 MB without).
     pf = pq.ParquetFile(path, pre_buffer=False)
@@ -74,8 +76,10 @@ def iter_frames(path: Path, undecodable: list[int], span: tuple[int, int] | None
                 img = to_gray(c["encoding"][i], c["data"][i], c["width"][i], c["height"][i], c["step"][i],
                               c["big_endian"][i])
             except FlightfuseError:
-                undecodable.append(int(c["t_ns"][i]))
+                undecodable.append(index - 1)
                 continue
+            if rows is not None:
+                rows.append(index - 1)
             yield int(c["t_ns"][i]), img
 
 
@@ -85,6 +89,7 @@ def _measure_span(frames_path: Path, span: tuple[int, int], model, gyro, cfg, ti
             undecodable)
 
 
+IMU_AXES = ("gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z")
 SPAN_FRAMES = 1200  # frames per independently tracked span (60 s at 20 fps)
 
 
@@ -101,10 +106,11 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
         raise FlightfuseError(f"{flight}/camera.yaml has no intrinsics (no CameraInfo in the log): pass "
                               "--camchain to ingest")
     model = CameraModel.from_camchain(cam)
-    imu = pq.read_table(flight / "imu.parquet").to_pandas()
-    t = imu["t_ns"].to_numpy()
-    g = imu[["gyro_x", "gyro_y", "gyro_z"]].to_numpy()
-    a = imu[["accel_x", "accel_y", "accel_z"]].to_numpy()
+    # ParquetFile.read, not read_table: the latter imports pyarrow.dataset and pandas (0.4 s a process).
+    imu = pq.ParquetFile(flight / "imu.parquet").read(columns=["t_ns", *IMU_AXES])
+    t = imu.column("t_ns").to_numpy()
+    g = np.column_stack([imu.column(c).to_numpy() for c in IMU_AXES[:3]])
+    a = np.column_stack([imu.column(c).to_numpy() for c in IMU_AXES[3:]])
     gyro = GyroAttitude.from_imu(t, g, static_bias(t, g))
     tilt = None
     if initial_tilt(t, a) is not None:
@@ -122,32 +128,41 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
     # The motionless segments (as the fuse stage finds them): there the camera does not translate.
     still = np.array([[t[sg.start], t[sg.stop - 1]] for sg in static_segments(t, g, a, min_duration_s=2.0)],
                      dtype=np.int64).reshape(-1, 2)
-    undecodable: list[int] = []
     cfg = FlowConfig(time_offset=time_offset)
     frames_path = flight / "frames.parquet"
     n_frames = pq.ParquetFile(frames_path).metadata.num_rows
+    # First the vignetting, over the flight's first moving frames (tracking only), so that every span
+    # is flattened from its first frame; the leading motionless pairs are measured there once.
+    first_undecodable: list[int] = []
+    first_rows: list[int] = []
+    first = measure_first_pass(iter_frames(frames_path, first_undecodable, rows=first_rows), model, gyro, cfg, tilt,
+                               still)
+    restart = first_rows[first.restart] if first_rows else n_frames - 1  # as a row of frames.parquet
+    undecodable = [r for r in first_undecodable if r < restart]
+    # None: too few moving frames in the whole flight, so none in any span either.
+    vignetting = np.zeros(3) if first.vignetting is None else first.vignetting
     # The spans are fixed by the frame count, never by the machine: the same log gives the same
     # flow.parquet on 2 cores and on 64 (only the number of threads working through them differs).
+    # Neighbouring spans share their boundary frame, so no pair is lost; tracks restart there.
     n_spans = max(1, int(np.ceil((n_frames - 1) / SPAN_FRAMES)))
-    workers = min(workers or usable_cpus(), n_spans)
-    # The vignetting once for the flight, over its first moving frames (tracking only; 3.8 s of the
-    # demo's 26 s on one core), so that every span is flattened from its first frame.
-    vignetting = measure_vignetting(iter_frames(frames_path, []), model, gyro, cfg)
-    if n_spans == 1:
-        res = compute_flow(iter_frames(frames_path, undecodable), model, gyro, cfg, progress=progress, tilt=tilt,
-                           still=still, vignetting=vignetting)
+    bounds = np.minimum(np.arange(n_spans + 1) * SPAN_FRAMES, n_frames - 1)
+    spans = [(max(int(bounds[k]), restart), int(bounds[k + 1])) for k in range(n_spans) if bounds[k + 1] > restart]
+    workers = min(workers or usable_cpus(), max(len(spans), 1))
+    if len(spans) <= 1:
+        pairs = first.rows
+        if spans:
+            pairs = pairs + measure_pairs(iter_frames(frames_path, undecodable, spans[0]), model, gyro, cfg, progress,
+                                          tilt, still, vignetting)
     else:
         # Spans of the frame sequence measured concurrently in threads: OpenCV releases the GIL in
         # decoding, tracking and fitting (1.4x on 2 cores on the demo flight; spawned processes were
         # no faster once their start-up is paid, and cannot run inside Dask's daemonic workers).
-        # Neighbouring spans share their boundary frame, so no pair is lost; tracks restart there.
-        bounds = np.minimum(np.arange(n_spans + 1) * SPAN_FRAMES, n_frames - 1)
-        spans = [(int(bounds[k]), int(bounds[k + 1])) for k in range(n_spans)]
         with ThreadPoolExecutor(workers) as pool:
             parts = list(pool.map(lambda sp: _measure_span(frames_path, sp, model, gyro, cfg, tilt, still, vignetting),
                                   spans))
-        undecodable = [t for part in parts for t in part[1]]
-        res = finish_flow([r for part in parts for r in part[0]], model, gyro, cfg)
+        undecodable += [r for part in parts for r in part[1]]
+        pairs = first.rows + [r for part in parts for r in part[0]]
+    res = finish_flow(pairs, model, gyro, cfg)
     if res.t0_ns.size == 0:
         raise FlightfuseError(f"{flight}: fewer than two decodable frames")
     cols = {"t0_ns": res.t0_ns, "t1_ns": res.t1_ns, "rx": res.rotvec[:, 0], "ry": res.rotvec[:, 1],
@@ -175,7 +190,8 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
                  "in the body frame at t1 from the ground plane's normal; times on the IMU clock"})
     write_table(pa.table(cols), out / "flow.parquet", FLOW_UNITS, metadata=summary)
     with atomic_path(out / "flow_quality.png", suffix=".png") as tmp:
-        plot_flow_quality(pq.read_table(out / "flow.parquet").to_pandas(), tmp)
+        table = pq.ParquetFile(out / "flow.parquet").read()
+        plot_flow_quality({c: table.column(c).to_numpy() for c in table.column_names if c not in ("method", "reason")}, tmp)
     return summary
 
 

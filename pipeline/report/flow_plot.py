@@ -7,13 +7,16 @@ import numpy as np
 
 
 def plot_flow_quality(df, path, title: str = "") -> None:
+    """``df``: flow.parquet's columns (a DataFrame or a mapping of column names to arrays)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
-    t = (df["t1_ns"].to_numpy() - df["t0_ns"].iloc[0]) * 1e-9
-    ok = df["ok"].to_numpy()
+    df = {c: np.asarray(df[c]) for c in df}
+    t = (df["t1_ns"] - df["t0_ns"][0]) * 1e-9
+    ok = df["ok"].astype(bool)
     # Fixed margins, as the Allan plot's: the constrained layout was a third of this plot's 2.5 s
     # (a tight bbox of every log axis's tick labels), paid by every `flightfuse flow`.
     fig, ax = plt.subplots(4, 1, figsize=(12, 9), sharex=True)
@@ -30,6 +33,9 @@ def plot_flow_quality(df, path, title: str = "") -> None:
         ax[2].semilogy(t, df["gyro_disagreement_deg"], lw=0.6, alpha=0.7, label="|flow - gyro|")
     ax[2].set_ylabel("rotation [deg]")
     ax[2].legend(fontsize=8)
+    for a in ax[1:3]:
+        # Minor ticks on the log axes are a third of the drawing (a tick object each), for no reading.
+        a.yaxis.set_minor_locator(matplotlib.ticker.NullLocator())
     ax[3].fill_between(t, 0, 1, where=~ok, color="tab:red", alpha=0.5, step="mid", label="not ok")
     ax[3].fill_between(t, 0, 1, where=ok, color="tab:green", alpha=0.3, step="mid", label="ok")
     ax[3].set_yticks([])

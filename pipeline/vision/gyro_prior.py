@@ -6,9 +6,8 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from pipeline.so3 import integrate_gyro, quat_conjugate, quat_multiply, quat_to_rotvec, unit_quat_to_matrix
+from pipeline.so3 import integrate_gyro, quat_conjugate, quat_multiply, quat_to_rotvec, shortest_arc, unit_quat_to_matrix
 
 
 @dataclass
@@ -86,8 +85,7 @@ def initial_tilt(t_ns: np.ndarray, accel: np.ndarray, seconds: float = 2.0) -> n
     if np.any(a.std(axis=0) > 0.3) or not 8.0 < np.linalg.norm(a.mean(axis=0)) < 11.6:
         return None
     up_b = a.mean(axis=0) / np.linalg.norm(a.mean(axis=0))  # specific force at rest points up
-    rot, _ = Rotation.align_vectors([[0.0, 0.0, 1.0]], [up_b])
-    return rot.as_matrix()
+    return shortest_arc(np.array([0.0, 0.0, 1.0]), up_b)
 
 
 @dataclass

@@ -14,14 +14,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.so3 import matrix_to_rotvec, rotvec_to_matrix
 from pipeline.vision.gyro_prior import GyroAttitude
 
 
 def chain_spans(t0: np.ndarray, t1: np.ndarray, r: np.ndarray, ok: np.ndarray,
                 span_pairs: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Compose runs of consecutive ok pairs (t1 of one = t0 of the next) into spans of rotations."""
-    from scipy.spatial.transform import Rotation
-
     s0, s1, rs = [], [], []
     i, n = 0, t0.size
     while i < n:
@@ -32,10 +31,10 @@ def chain_spans(t0: np.ndarray, t1: np.ndarray, r: np.ndarray, ok: np.ndarray,
         while j + 1 < n and ok[j + 1] and t0[j + 1] == t1[j] and j + 1 - i < span_pairs:
             j += 1
         if j - i + 1 >= max(span_pairs // 2, 1):
-            R = Rotation.identity()
+            R = np.eye(3)
             for k in range(i, j + 1):
-                R = R * Rotation.from_rotvec(r[k])
-            s0.append(t0[i]), s1.append(t1[j]), rs.append(R.as_rotvec())
+                R = R @ rotvec_to_matrix(r[k])
+            s0.append(t0[i]), s1.append(t1[j]), rs.append(matrix_to_rotvec(R))
         i = j + 1
     return np.array(s0, np.int64), np.array(s1, np.int64), np.array(rs).reshape(-1, 3)
 

@@ -74,12 +74,19 @@ def test_the_camera_gives_tilt_updates_and_metrics_count_them(flown):
     assert counts["camera_rejected"] <= 0.1 * max(counts["camera"], 1)
 
 
-def test_the_vignetting_is_measured_once_for_the_flight_and_every_pair_is_flat(flown):
+def test_the_vignetting_is_measured_once_for_the_flight_and_every_moving_pair_is_flat(flown):
     """130 s at 10 fps is two spans: both flattened from their first frame with the first pass's
-    coefficients (the simulator's lens falls to 0.75 at the corner)."""
+    coefficients (the simulator's lens falls to 0.75 at the corner). The still start's pairs come
+    from the first pass, unflattened (where the image does not move the vignetting leans no track),
+    and every pair after it is flat."""
     _, flow, _, flight = flown
     (coeffs,) = flow["vignetting_log_coeffs"]
     model = CameraModel.from_camchain(yaml.safe_load((flight / "camera.yaml").read_text())["cam0"])
     corner = float(np.exp(_terms(np.array([0.0]), np.array([0.0]), model.K) @ np.array(coeffs))[0])
     assert 0.65 < corner < 0.9, corner
-    assert pq.read_table(flight / "flow.parquet", columns=["flattened"]).column(0).to_numpy().all()
+    df = pq.read_table(flight / "flow.parquet", columns=["t1_ns", "flattened"]).to_pandas()
+    flat = df["flattened"].to_numpy()
+    first = int(np.argmax(flat))
+    assert flat[first:].all()
+    t_rel = (df["t1_ns"].to_numpy() - df["t1_ns"].iloc[0]) * 1e-9
+    assert 10.0 < t_rel[first] <= 15.5  # the 15-s still start, less its motionless margin

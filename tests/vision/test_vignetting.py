@@ -43,3 +43,23 @@ def test_too_few_observations_correct_nothing():
     o = _observations(np.array([-0.2, -0.3, 0.0]), n_tracks=50)
     est = vignetting_from_tracks(o[:, 0].astype(int), o[:, 1].astype(int), o[:, 2], o[:, 3], o[:, 4], K)
     assert not np.any(est) and flat_field((480, 640), K, est) is None
+
+
+def test_brightness_at_the_tracks_is_the_blurred_image_interpolated_there():
+    """smoothed_brightness against the whole frame blurred (sigma 2 px, in floating point, edges
+    repeated) and interpolated bilinearly at the same points, written out here."""
+    import cv2
+
+    from pipeline.vision.flow import smoothed_brightness
+
+    rng = np.random.default_rng(4)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (120, 160)).astype(np.uint8), (0, 0), 1.0)
+    blurred = cv2.GaussianBlur(img.astype(np.float64), (13, 13), 2.0, borderType=cv2.BORDER_REPLICATE)
+    xy = rng.uniform([0, 0], [159, 119], (500, 2))
+    x0, y0 = np.floor(xy[:, 0]).astype(int), np.floor(xy[:, 1]).astype(int)
+    ax, ay = xy[:, 0] - x0, xy[:, 1] - y0
+    x1, y1 = np.minimum(x0 + 1, 159), np.minimum(y0 + 1, 119)
+    ref = ((1 - ay) * ((1 - ax) * blurred[y0, x0] + ax * blurred[y0, x1])
+           + ay * ((1 - ax) * blurred[y1, x0] + ax * blurred[y1, x1]))
+    inner = (xy[:, 0] < 158) & (xy[:, 1] < 118)  # the last column / row: a sample beyond it is repeated
+    assert np.abs(smoothed_brightness(img, xy)[inner] - ref[inner]).max() < 1e-9
