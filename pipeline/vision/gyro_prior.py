@@ -42,8 +42,7 @@ class GyroAttitude:
     def relative_matrix(self, t0_ns: int, t1_ns: int) -> np.ndarray:
         """R_b0b1 as a matrix for one pair of times (the flow's per-frame prior: one conversion, not
         three through a rotation vector)."""
-        q0, q1 = self.at(np.array([t0_ns, t1_ns]))  # one lookup for both times
-        return unit_quat_to_matrix(quat_multiply(quat_conjugate(q0), q1))
+        return _relative_matrix(self.t_ns, self.q, np.int64(t0_ns), np.int64(t1_ns))
 
 
 @numba.njit(cache=True)
@@ -65,6 +64,27 @@ def _interpolate(t_ref: np.ndarray, q_ref: np.ndarray, t: np.ndarray) -> np.ndar
         for j in range(4):
             out[k, j] /= norm
     return out
+
+
+@numba.njit(cache=True)
+def _relative_matrix(t_ref: np.ndarray, q_ref: np.ndarray, t0: np.int64, t1: np.int64) -> np.ndarray:
+    """R_b0b1 = R(q0)^T R(q1) of the interpolated attitudes at t0 and t1, in numba (numpy's
+    quaternion product and conversion were ~150 us a frame); as unit_quat_to_matrix(conj(q0) q1)
+    to rounding."""
+    q = _interpolate(t_ref, q_ref, np.array([t0, t1], dtype=np.int64))
+    aw, ax, ay, az = q[0, 0], -q[0, 1], -q[0, 2], -q[0, 3]
+    bw, bx, by, bz = q[1, 0], q[1, 1], q[1, 2], q[1, 3]
+    w = aw * bw - ax * bx - ay * by - az * bz
+    x = aw * bx + ax * bw + ay * bz - az * by
+    y = aw * by - ax * bz + ay * bw + az * bx
+    z = aw * bz + ax * by - ay * bx + az * bw
+    n = np.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    R = np.empty((3, 3))
+    R[0, 0], R[0, 1], R[0, 2] = 1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)
+    R[1, 0], R[1, 1], R[1, 2] = 2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)
+    R[2, 0], R[2, 1], R[2, 2] = 2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)
+    return R
 
 
 def static_bias(t_ns: np.ndarray, gyro: np.ndarray, seconds: float = 2.0) -> np.ndarray:

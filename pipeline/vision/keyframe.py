@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 
 from pipeline.so3 import rotvec_to_matrix as _exp
-from pipeline.vision.rotation import plane_jacobian, rotation_angle, translation_for_normal
+from pipeline.vision.rotation import plane_normal_equations, rotation_angle, translation_for_normal
 
 
 @dataclass(frozen=True)
@@ -77,32 +77,14 @@ class KeyframeMeasurement:
 
 def _tangent_basis(n: np.ndarray) -> np.ndarray:
     """Two unit vectors (3, 2) orthogonal to ``n`` and to each other."""
-    a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(n, a)
-    e1 /= np.linalg.norm(e1)
-    return np.column_stack([e1, np.cross(n, e1)])
-
-
-def _residual(p: np.ndarray, R10: np.ndarray, u: np.ndarray, n: np.ndarray, B: np.ndarray,
-              X0: np.ndarray, x1: np.ndarray) -> np.ndarray:
-    nn = n + B @ p[6:8]
-    nn /= np.linalg.norm(nn)
-    H = _exp(p[:3]) @ R10 + np.outer(u + p[3:6], nn)
-    q = X0 @ H.T
-    return (q[:, :2] / q[:, 2:3] - x1).ravel()
-
-
-def _jacobian(k: int, R10, u, n, B, X0, x1) -> tuple[np.ndarray, np.ndarray]:
-    """Residual and its Jacobian at p = 0, analytic (as rotation.refine_planar's, with the normal in
-    its tangent plane: d nn / d p[6:8] = B at p = 0, B being orthogonal to n). Forward differences
-    cost k + 1 residual evaluations, a twentieth of the flow's time."""
-    Rx = X0 @ R10.T
-    nx = X0 @ n
-    q = Rx + np.outer(nx, u)
-    w = 1.0 / q[:, 2]
-    r0 = np.column_stack([q[:, 0] * w, q[:, 1] * w]) - x1
-    J = plane_jacobian(Rx, q, nx, u, X0 @ B if k == 8 else None, k)
-    return r0.ravel(), J
+    # The cross products written out: np.cross costs ~60 us a call, a third of the keyframe fit's glue.
+    if abs(n[0]) < 0.9:  # n x (1, 0, 0)
+        e1 = np.array([0.0, n[2], -n[1]])
+    else:  # n x (0, 1, 0)
+        e1 = np.array([-n[2], 0.0, n[0]])
+    e1 /= np.sqrt(e1 @ e1)
+    e2 = np.array([n[1] * e1[2] - n[2] * e1[1], n[2] * e1[0] - n[0] * e1[2], n[0] * e1[1] - n[1] * e1[0]])
+    return np.column_stack([e1, e2])
 
 
 def refine_normal(R10: np.ndarray, u: np.ndarray, n: np.ndarray, X0: np.ndarray, x1: np.ndarray,
@@ -114,11 +96,13 @@ def refine_normal(R10: np.ndarray, u: np.ndarray, n: np.ndarray, X0: np.ndarray,
     residual rms (normalised units)."""
     R10, u, n = R10.copy(), u.copy(), n / np.linalg.norm(n)
     k = 8 if with_normal else 6
+    X0, x1 = np.ascontiguousarray(X0, dtype=np.float64), np.ascontiguousarray(x1, dtype=np.float64)
     for _ in range(iterations):
         B = _tangent_basis(n)
-        r0, J = _jacobian(k, R10, u, n, B, X0, x1)
-        JTJ = J.T @ J
-        step = np.linalg.lstsq(JTJ + 1e-12 * np.trace(JTJ) / k * np.eye(k), -J.T @ r0, rcond=None)[0]
+        # The normal equations of the analytic Jacobian, accumulated in numba (J never formed; at p = 0
+        # the normal's derivative is B): forming J in numpy was two thirds of a keyframe fit's 2 ms.
+        JTJ, JTr, _ = plane_normal_equations(R10, u, n, B, X0, x1, k)
+        step = np.linalg.lstsq(JTJ + 1e-12 * np.trace(JTJ) / k * np.eye(k), -JTr, rcond=None)[0]
         R10 = _exp(step[:3]) @ R10
         u = u + step[3:6]
         if with_normal:
@@ -127,9 +111,9 @@ def refine_normal(R10: np.ndarray, u: np.ndarray, n: np.ndarray, X0: np.ndarray,
         if np.linalg.norm(step) < 1e-10:
             break
     B = _tangent_basis(n)
-    r, J = _jacobian(k, R10, u, n, B, X0, x1)
-    s2 = float(r @ r) / max(r.size - k, 1)
-    cov = np.linalg.pinv(J.T @ J) * s2
+    JTJ, _, rss = plane_normal_equations(R10, u, n, B, X0, x1, k)
+    s2 = rss / max(2 * X0.shape[0] - k, 1)
+    cov = np.linalg.pinv(JTJ) * s2
     cov_n = B @ cov[6:8, 6:8] @ B.T if with_normal else np.full((3, 3), np.nan)
     return R10, u, n, cov[0:3, 0:3], cov_n, float(np.sqrt(s2))
 

@@ -41,12 +41,6 @@ def _normal_from_angles(a: np.ndarray) -> np.ndarray:
     return n
 
 
-def _angles_from_normal(n: np.ndarray) -> np.ndarray:
-    norm = np.linalg.norm(n)
-    n = n / norm if norm > 0 else np.array([0.0, 0.0, 1.0])
-    return np.array([np.arccos(np.clip(n[2], -1, 1)), np.arctan2(n[1], n[0])])
-
-
 def rotation_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
     """Angle between two rotation matrices [rad], from the trace (cheaper than a rotation vector): how
     a homography's solution is compared with the gyro's prior."""
@@ -72,45 +66,12 @@ def planar_parameters(u: np.ndarray, rotation_only: bool = False) -> int:
     return 8 if np.linalg.norm(u) > 1e-4 else 6
 
 
-def plane_jacobian(Rx: np.ndarray, q: np.ndarray, nx: np.ndarray, u: np.ndarray, dnx: np.ndarray | None,
-                   k: int) -> np.ndarray:
-    """Jacobian (2m, k) of the projections q[:, :2] / q[:, 2] of q = R x0 + (n . x0) u, rows x, y
-    interleaved, with respect to a left rotation perturbation (3), u (3, when k > 3) and the normal's
-    two coordinates (when k == 8), given Rx = R x0, nx = n . x0 and dnx (m, 2), the normal's two
-    directions dotted with x0: the keyframe fit's tangent plane (refine_planar's numba kernel,
-    _planar_normal_equations, writes the same rows out point by point for its angles)."""
-    w = 1.0 / q[:, 2]
-    zero = np.zeros_like(w)
-    J = np.empty((2 * q.shape[0], k))
-    for row, D in ((0, np.column_stack([w, zero, -q[:, 0] * w * w])), (1, np.column_stack([zero, w, -q[:, 1] * w * w]))):
-        # d q = dtheta x (R x0): d proj / d dtheta = (R x0) x D (written out: np.cross costs 3x this)
-        cols = [np.column_stack([Rx[:, 1] * D[:, 2] - Rx[:, 2] * D[:, 1], Rx[:, 2] * D[:, 0] - Rx[:, 0] * D[:, 2],
-                                 Rx[:, 0] * D[:, 1] - Rx[:, 1] * D[:, 0]])]
-        if k > 3:
-            cols.append(D * nx[:, None])  # d q / d u = (n . x0) I
-        if k == 8:
-            cols.append((D @ u)[:, None] * dnx)  # d q / d n_j = u (dn_j . x0)
-        J[row::2] = np.hstack(cols)
-    return J
-
-
 @numba.njit(cache=True)
-def _planar_normal_equations(p, R10, u, ang, X0, x1, k, u_prior, u_w, n_prior, n_w, JTJ, JTr, jacobian=True):
-    """J^T J and J^T r of refine_planar's residual at p (k parameters: rotation perturbed on the
-    left, u, the normal's angles), accumulated point by point without forming J; returns the pixel
-    residuals' sum of squares (alone, JTJ and JTr untouched, when not ``jacobian``). u_w / n_w: the
-    priors' weights (0: no prior)."""
-    R = np.empty((3, 3))
-    E = _exp(p[0:3])
-    for r in range(3):
-        for c in range(3):
-            R[r, c] = E[r, 0] * R10[0, c] + E[r, 1] * R10[1, c] + E[r, 2] * R10[2, c]
-    a0, a1 = ang[0] + (p[6] if k == 8 else 0.0), ang[1] + (p[7] if k == 8 else 0.0)
-    nn = np.array([np.sin(a0) * np.cos(a1), np.sin(a0) * np.sin(a1), np.cos(a0)])
-    dn = np.array([[np.cos(a0) * np.cos(a1), -np.sin(a0) * np.sin(a1)],
-                   [np.cos(a0) * np.sin(a1), np.sin(a0) * np.cos(a1)],
-                   [-np.sin(a0), 0.0]])
-    uu = np.array([u[0] + p[3], u[1] + p[4], u[2] + p[5]])
+def _plane_normal_equations(R, uu, nn, dn, X0, x1, k, JTJ, JTr, jacobian):
+    """J^T J (lower triangle) and J^T r of the projections of q = R x0 + (nn . x0) uu against x1, for
+    k parameters: a left rotation perturbation, uu, and two directions ``dn`` (3, 2) of the normal,
+    accumulated point by point without forming J; returns the residuals' sum
+    of squares (alone, JTJ and JTr untouched, when not ``jacobian``)."""
     if jacobian:
         JTJ[:, :] = 0.0
         JTr[:] = 0.0
@@ -147,6 +108,27 @@ def _planar_normal_equations(p, R10, u, ang, X0, x1, k, u_prior, u_w, n_prior, n
                 JTr[a] += row[a] * res
                 for b in range(a + 1):
                     JTJ[a, b] += row[a] * row[b]
+    return rss
+
+
+@numba.njit(cache=True)
+def _planar_normal_equations(p, R10, u, ang, X0, x1, k, u_prior, u_w, n_prior, n_w, JTJ, JTr, jacobian=True):
+    """J^T J and J^T r of refine_planar's residual at p (k parameters: rotation perturbed on the
+    left, u, the normal's angles), accumulated point by point without forming J; returns the pixel
+    residuals' sum of squares (alone, JTJ and JTr untouched, when not ``jacobian``). u_w / n_w: the
+    priors' weights (0: no prior)."""
+    R = np.empty((3, 3))
+    E = _exp(p[0:3])
+    for r in range(3):
+        for c in range(3):
+            R[r, c] = E[r, 0] * R10[0, c] + E[r, 1] * R10[1, c] + E[r, 2] * R10[2, c]
+    a0, a1 = ang[0] + (p[6] if k == 8 else 0.0), ang[1] + (p[7] if k == 8 else 0.0)
+    nn = np.array([np.sin(a0) * np.cos(a1), np.sin(a0) * np.sin(a1), np.cos(a0)])
+    dn = np.array([[np.cos(a0) * np.cos(a1), -np.sin(a0) * np.sin(a1)],
+                   [np.cos(a0) * np.sin(a1), np.sin(a0) * np.cos(a1)],
+                   [-np.sin(a0), 0.0]])
+    uu = np.array([u[0] + p[3], u[1] + p[4], u[2] + p[5]])
+    rss = _plane_normal_equations(R, uu, nn, dn, X0, x1, k, JTJ, JTr, jacobian)
     if not jacobian:
         return rss
     if u_w > 0.0 and k > 3:
@@ -165,6 +147,19 @@ def _planar_normal_equations(p, R10, u, ang, X0, x1, k, u_prior, u_w, n_prior, n
         for b in range(a):
             JTJ[b, a] = JTJ[a, b]
     return rss
+
+
+@numba.njit(cache=True)
+def plane_normal_equations(R, uu, nn, dn, X0, x1, k):
+    """(J^T J (k, k), J^T r (k,), r . r) of the plane's projections at R, uu, nn, the normal
+    perturbed along the columns of ``dn`` (the keyframe fit's tangent plane)."""
+    JTJ = np.zeros((k, k))
+    JTr = np.zeros(k)
+    rss = _plane_normal_equations(R, uu, nn, dn, X0, x1, k, JTJ, JTr, True)
+    for a in range(k):
+        for b in range(a):
+            JTJ[b, a] = JTJ[a, b]
+    return JTJ, JTr, rss
 
 
 @numba.njit(cache=True)
@@ -200,7 +195,7 @@ def refine_planar(R10: np.ndarray, u: np.ndarray, n: np.ndarray, x0: np.ndarray,
 
     The residuals are the projections of q = exp(dtheta) R10 x0 + (n . x0) (u + du) against x1, with
     an analytic Jacobian (the rotation perturbed on the left, as the update applies it; see
-    plane_jacobian). With (almost) no translation the plane's normal is unobservable: then only
+    _plane_normal_equations). With (almost) no translation the plane's normal is unobservable: then only
     (dtheta, u) are refined. ``u_prior`` (u, sigma): smooth motion, t/d changes little between
     consecutive frame pairs; as extra residuals scaled to the pixel noise it separates rotation from
     translation, which a single planar view confuses (a small tilt and a small shift move the image
@@ -208,20 +203,42 @@ def refine_planar(R10: np.ndarray, u: np.ndarray, n: np.ndarray, x0: np.ndarray,
     the homography barely determines it, and every degree of error in it leaks into the rotation.
     The iterations run in numba (_planar_gauss_newton): in numpy their small-array calls were a
     seventh of the flow's time."""
-    ang = _angles_from_normal(n)
     k = planar_parameters(u, rotation_only)
-    up, uw = (np.zeros(3), 0.0) if u_prior is None else (np.asarray(u_prior[0], float), pixel_sigma / u_prior[1])
-    npr, nw = (np.zeros(3), 0.0) if n_prior is None else (np.asarray(n_prior[0], float), pixel_sigma / n_prior[1])
-    p, JTJ, rss = _planar_gauss_newton(np.ascontiguousarray(R10, float), np.asarray(u, float), ang,
-                                       np.ascontiguousarray(x0, float), np.ascontiguousarray(x1, float), k,
-                                       iterations, up, uw, npr, nw)
-    s2 = rss / max(2 * x0.shape[0] - k, 1)
+    up, uw = (_ZERO3, 0.0) if u_prior is None else (np.asarray(u_prior[0], float), pixel_sigma / u_prior[1])
+    npr, nw = (_ZERO3, 0.0) if n_prior is None else (np.asarray(n_prior[0], float), pixel_sigma / n_prior[1])
+    R_new, u_new, n_new, cov_rot, s2 = _planar_fit(np.ascontiguousarray(R10, float), np.asarray(u, float),
+                                                   np.asarray(n, float), np.ascontiguousarray(x0, float),
+                                                   np.ascontiguousarray(x1, float), k, iterations, up, uw, npr, nw)
+    return R_new, u_new, n_new, cov_rot, float(np.sqrt(s2))
+
+
+_ZERO3 = np.zeros(3)
+
+
+@numba.njit(cache=True)
+def _planar_fit(R10, u, n, X0, x1, k, iterations, u_prior, u_w, n_prior, n_w):
+    """refine_planar's work in numba (its glue in numpy, the normal's angles, the pseudo-inverse and
+    the covariance's rotation, was 0.13 of its 0.2 ms): (R10, u, n, the rotation's covariance, s^2)."""
+    norm = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+    nz, ny, nx_ = (n[2] / norm, n[1] / norm, n[0] / norm) if norm > 0 else (1.0, 0.0, 0.0)
+    ang = np.array([np.arccos(min(max(nz, -1.0), 1.0)), np.arctan2(ny, nx_)])
+    p, JTJ, rss = _planar_gauss_newton(R10, u, ang, X0, x1, k, iterations, u_prior, u_w, n_prior, n_w)
+    s2 = rss / max(2 * X0.shape[0] - k, 1)
     cov_full = np.linalg.pinv(JTJ) * s2
     R_new = _exp(p[:3]) @ R10
     # The perturbation is on the left of R10 (R10 = R_c1c0); the caller wants the covariance of
     # R_c0c1 = R10^T, whose right perturbation is -R10^T dtheta: same covariance rotated by R10^T.
-    cov_rot = R_new.T @ cov_full[:3, :3] @ R_new
-    return R_new, u + p[3:6], _normal_from_angles(ang + p[6:8] if k == 8 else ang), cov_rot, float(np.sqrt(s2))
+    cov_rot = R_new.T @ np.ascontiguousarray(cov_full[:3, :3]) @ R_new
+    a0, a1 = (ang[0] + p[6], ang[1] + p[7]) if k == 8 else (ang[0], ang[1])
+    n_new = np.array([np.sin(a0) * np.cos(a1), np.sin(a0) * np.sin(a1), np.cos(a0)])
+    return R_new, u + p[3:6], n_new, cov_rot, s2
+
+
+def _parallax_px(x0: np.ndarray, x1: np.ndarray, prior10: np.ndarray, f: float) -> float:
+    """The flow left after removing the prior's rotation [px, median]. Without it the essential matrix
+    is degenerate (and costly), so it is only tried for many tracks with parallax that no plane explains."""
+    X0all = np.column_stack([x0, np.ones(x0.shape[0])]) @ prior10.T
+    return float(np.median(np.linalg.norm(X0all[:, :2] / X0all[:, 2:3] - x1, axis=1))) * f
 
 
 def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: np.ndarray,
@@ -254,23 +271,22 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
     count, Rs, ts, ns = cv2.decomposeHomographyMat(H, np.eye(3))
     # A degenerate homography (tracks nearly on one line) can decompose into non-finite solutions:
     # the pair is then unusable, not an error (seen once in 12 000 pairs of a 10-min flight).
-    finite = [i for i in range(count) if np.all(np.isfinite(Rs[i])) and np.all(np.isfinite(ts[i]))
-              and np.all(np.isfinite(ns[i]))]
-    if not finite:
+    Rs, ts, ns = np.asarray(Rs), np.asarray(ts).reshape(count, 3), np.asarray(ns).reshape(count, 3)
+    finite = np.isfinite(Rs).all(axis=(1, 2)) & np.isfinite(ts).all(axis=1) & np.isfinite(ns).all(axis=1)
+    if not finite.any():
         return unusable
     prior10 = np.eye(3) if R_c0c1_prior is None else R_c0c1_prior.T
-    def score(i: int) -> float:
-        s = rotation_angle(Rs[i], prior10)
-        if normal_prior is not None:
-            s += 0.05 * float(np.arccos(np.clip(ns[i].ravel() @ normal_prior, -1.0, 1.0)))
-        return s
-
-    best = min(finite, key=score)
+    # Each solution's angle from the prior (rotation_angle, for all at once: trace(R P^T) = sum R * P),
+    # plus a little of its normal's angle from the prior's; the first of equal scores wins, as min did.
+    score = np.arccos(np.clip((np.einsum("kij,ij->k", Rs, prior10) - 1.0) / 2.0, -1.0, 1.0))
+    if normal_prior is not None:
+        score = score + 0.05 * np.arccos(np.clip(ns @ normal_prior, -1.0, 1.0))
+    best = int(np.argmin(np.where(finite, score, np.inf)))
     U, _, Vt = np.linalg.svd(Rs[best])  # nearly pure rotations decompose into not quite orthonormal R
     R10 = U @ Vt
     # decomposeHomographyMat scales H to unit second singular value: H = R + t n^T with d = 1.
-    u = ts[best].ravel()
-    nrm = ns[best].ravel()
+    u = ts[best].copy()
+    nrm = ns[best].copy()
     if normal_prior is not None and nrm @ normal_prior < 0:
         u, nrm = -u, -nrm
     # decomposeHomographyMat fixes d = 1 with n of unit length, as our (u, n) do; the sign of the
@@ -309,12 +325,8 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
         if rss_f > 0 and (rss_r - rss_f) / (k_full - 3) / (rss_f / dof_f) < F_TRANSLATION_1PCT:
             R10, u, cov, rms = R10_r, np.zeros(3), cov_r, rms_r
     method = "homography"
-    inlier_ratio = inl.mean()
-    # Parallax: the flow left after removing the prior's rotation. Without it the essential matrix is
-    # degenerate (and costly), so it is only tried for many tracks with parallax that no plane explains.
-    X0all = np.column_stack([x0, np.ones(n)]) @ prior10.T
-    parallax = float(np.median(np.linalg.norm(X0all[:, :2] / X0all[:, 2:3] - x1, axis=1))) * f
-    if try_essential and not motionless and inlier_ratio < 0.3 and n >= 60 and parallax > 2.0:
+    inlier_ratio = inl.sum() / n
+    if try_essential and not motionless and inlier_ratio < 0.3 and n >= 60 and _parallax_px(x0, x1, prior10, f) > 2.0:
         E, emask = cv2.findEssentialMat(x0, x1, np.eye(3), cv2.RANSAC, 0.999, ransac_px / f, maxIters=200)
         if E is not None and E.shape == (3, 3):
             ok, R_e, t_e, pmask = cv2.recoverPose(E, x0, x1, np.eye(3), mask=emask)

@@ -125,7 +125,9 @@ class KltTracker:
 
     def _covered(self, shape: tuple[int, ...]) -> float:
         gx, gy = self.config.grid
-        return np.unique(self._cells(shape)).size / (gx * gy) if self._pts.shape[0] else 0.0
+        if not self._pts.shape[0]:
+            return 0.0
+        return np.count_nonzero(np.bincount(self._cells(shape), minlength=gx * gy)) / (gx * gy)
 
     def _thin(self, shape: tuple[int, ...]) -> None:
         """Keep at most a fair share of tracks per cell (the oldest: lowest ids), so that detection

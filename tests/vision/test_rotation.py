@@ -167,3 +167,36 @@ def test_the_planar_fits_normal_equations_are_a_numerical_jacobians(k):
     assert rss == pytest.approx(float(r[:120] @ r[:120]), rel=1e-12)
     np.testing.assert_allclose(JTJ, J.T @ J, rtol=1e-6, atol=1e-8 * np.abs(J.T @ J).max())
     np.testing.assert_allclose(JTr, J.T @ r, rtol=1e-6, atol=1e-8 * np.abs(J.T @ r).max())
+
+
+@pytest.mark.parametrize("k", [6, 8])
+def test_the_keyframe_fits_normal_equations_are_a_numerical_jacobians(k):
+    """The keyframe fit's normal equations (the normal perturbed in its tangent plane, as
+    keyframe.refine_normal does) against central differences of the residual written out in numpy."""
+    from pipeline.so3 import rotvec_to_matrix
+    from pipeline.vision.keyframe import _tangent_basis
+    from pipeline.vision.rotation import plane_normal_equations
+
+    rng = np.random.default_rng(10 + k)
+    R10 = rotvec_to_matrix(rng.normal(0, 0.05, 3))
+    u, n = rng.normal(0, 0.1, 3), np.array([0.03, -0.05, 1.0]) / np.linalg.norm([0.03, -0.05, 1.0])
+    B = _tangent_basis(n)
+    X0 = np.column_stack([rng.uniform(-0.7, 0.7, (80, 2)), np.ones(80)])
+    x1 = rng.uniform(-0.7, 0.7, (80, 2))
+
+    def residual(p):
+        nn = n + B @ p[6:8] if k == 8 else n
+        nn = nn / np.linalg.norm(nn)
+        q = X0 @ (rotvec_to_matrix(p[:3]) @ R10).T + np.outer(X0 @ nn, u + p[3:6])
+        return (q[:, :2] / q[:, 2:3] - x1).ravel()
+
+    J = np.empty((160, k))
+    for j in range(k):
+        e = np.zeros(8)
+        e[j] = 1e-6
+        J[:, j] = (residual(e) - residual(-e)) / 2e-6
+    JTJ, JTr, rss = plane_normal_equations(R10, u, n, B, X0, x1, k)
+    r = residual(np.zeros(8))
+    assert rss == pytest.approx(float(r @ r), rel=1e-12)
+    np.testing.assert_allclose(JTJ, J.T @ J, rtol=1e-6, atol=1e-8 * np.abs(J.T @ J).max())
+    np.testing.assert_allclose(JTr, J.T @ r, rtol=1e-6, atol=1e-8 * np.abs(J.T @ r).max())
