@@ -362,7 +362,8 @@ def _measure(frames, model: CameraModel, gyro: GyroAttitude | None, cfg: FlowCon
                         # A keyframe's tracks include the corners detected on it for this step.
                         still_open.append((i - 1, key[1], step.ids, step.prev))
                         continue
-                    common, a, b = np.intersect1d(key[2], step.ids, assume_unique=True, return_indices=True)
+                    a, b = _common_tracks(key[2], step.ids)
+                    common = key[2][a]
                     if (t_cam - key[1]) * 1e-9 >= kcfg.max_s or common.size < max(kcfg.min_share * key[2].size,
                                                                                   kcfg.min_common):
                         kms.append(_keyframe_pair(key[1], key[3][a], t_cam, step.cur[b], model, gyro, tilt,
@@ -386,6 +387,17 @@ def _measure(frames, model: CameraModel, gyro: GyroAttitude | None, cfg: FlowCon
         if progress:
             progress(i)
     return rows, None, (max(i, 0) if restart is None else restart)
+
+
+def _common_tracks(ids_a: np.ndarray, ids_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Indices into ``ids_a`` and ``ids_b`` (both ascending, as the tracker keeps its ids) of the ids
+    they share: np.intersect1d's return_indices, by one binary search instead of a sort (~30 us a
+    keyframe and frame)."""
+    if ids_a.size == 0 or ids_b.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    pos = np.minimum(np.searchsorted(ids_b, ids_a), ids_b.size - 1)
+    a = np.flatnonzero(ids_b[pos] == ids_a)
+    return a, pos[a]
 
 
 def _inside(intervals: np.ndarray, t0: int, t1: int) -> bool:

@@ -41,12 +41,6 @@ def _normal_from_angles(a: np.ndarray) -> np.ndarray:
     return n
 
 
-def rotation_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
-    """Angle between two rotation matrices [rad], from the trace (cheaper than a rotation vector): how
-    a homography's solution is compared with the gyro's prior."""
-    return float(np.arccos(np.clip((np.trace(Ra @ Rb.T) - 1.0) / 2.0, -1.0, 1.0)))
-
-
 def translation_for_normal(H: np.ndarray, R10: np.ndarray, n: np.ndarray) -> np.ndarray:
     """u = t/d of the plane homography ``H`` ~ R10 + u n^T for a given unit normal ``n``: H scaled to
     unit second singular value (d = 1, as cv2.decomposeHomographyMat scales it), its sign that of R10,
@@ -276,7 +270,7 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
     if not finite.any():
         return unusable
     prior10 = np.eye(3) if R_c0c1_prior is None else R_c0c1_prior.T
-    # Each solution's angle from the prior (rotation_angle, for all at once: trace(R P^T) = sum R * P),
+    # Each solution's angle from the prior (from the trace, for all at once: trace(R P^T) = sum R * P),
     # plus a little of its normal's angle from the prior's; the first of equal scores wins, as min did.
     score = np.arccos(np.clip((np.einsum("kij,ij->k", Rs, prior10) - 1.0) / 2.0, -1.0, 1.0))
     if normal_prior is not None:
