@@ -174,6 +174,14 @@ def rotvec_to_matrix(v):
     return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / (th * th)) * (K @ K)
 
 
+@numba.njit(cache=True, inline="always")
+def quat_mul_scalars(aw, ax, ay, az, bw, bx, by, bz):
+    """The Hamilton product a * b of two quaternions given as scalars (numba loops' form of
+    quat_multiply)."""
+    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+
+
 @numba.njit(cache=True)
 def _integrate_coning(q0, omega, dt):
     n = omega.shape[0]
@@ -197,10 +205,7 @@ def _integrate_coning(q0, omega, dt):
             s = 0.5 - ang * ang / 48.0
             c = 1.0 - ang * ang / 8.0
         dw, dx, dy, dz = c, p0 * s, p1 * s, p2 * s
-        nw = w * dw - x * dx - y * dy - z * dz
-        nx = w * dx + x * dw + y * dz - z * dy
-        ny = w * dy - x * dz + y * dw + z * dx
-        nz = w * dz + x * dy - y * dx + z * dw
+        nw, nx, ny, nz = quat_mul_scalars(w, x, y, z, dw, dx, dy, dz)
         norm = np.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
         w, x, y, z = nw / norm, nx / norm, ny / norm, nz / norm
         out[k + 1, 0], out[k + 1, 1], out[k + 1, 2], out[k + 1, 3] = w, x, y, z

@@ -7,7 +7,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from pipeline.so3 import integrate_gyro, quat_conjugate, quat_multiply, quat_to_rotvec, shortest_arc, unit_quat_to_matrix
+from pipeline.so3 import (integrate_gyro, quat_conjugate, quat_mul_scalars, quat_multiply, quat_to_rotvec, shortest_arc,
+                          unit_quat_to_matrix)
 
 
 @dataclass
@@ -72,12 +73,7 @@ def _relative_matrix(t_ref: np.ndarray, q_ref: np.ndarray, t0: np.int64, t1: np.
     quaternion product and conversion were ~150 us a frame); as unit_quat_to_matrix(conj(q0) q1)
     to rounding."""
     q = _interpolate(t_ref, q_ref, np.array([t0, t1], dtype=np.int64))
-    aw, ax, ay, az = q[0, 0], -q[0, 1], -q[0, 2], -q[0, 3]
-    bw, bx, by, bz = q[1, 0], q[1, 1], q[1, 2], q[1, 3]
-    w = aw * bw - ax * bx - ay * by - az * bz
-    x = aw * bx + ax * bw + ay * bz - az * by
-    y = aw * by - ax * bz + ay * bw + az * bx
-    z = aw * bz + ax * by - ay * bx + az * bw
+    w, x, y, z = quat_mul_scalars(q[0, 0], -q[0, 1], -q[0, 2], -q[0, 3], q[1, 0], q[1, 1], q[1, 2], q[1, 3])
     n = np.sqrt(w * w + x * x + y * y + z * z)
     w, x, y, z = w / n, x / n, y / n, z / n
     R = np.empty((3, 3))
