@@ -63,3 +63,26 @@ def test_brightness_at_the_tracks_is_the_blurred_image_interpolated_there():
            + ay * ((1 - ax) * blurred[y1, x0] + ax * blurred[y1, x1]))
     inner = (xy[:, 0] < 158) & (xy[:, 1] < 118)  # the last column / row: a sample beyond it is repeated
     assert np.abs(smoothed_brightness(img, xy)[inner] - ref[inner]).max() < 1e-9
+
+
+def test_the_first_pass_measures_the_still_start_and_says_where_the_spans_start():
+    """measure_first_pass: the pairs inside the still start are measured there (and not again), the
+    spans restart at its last frame; without a still start nothing is measured and they start at 0."""
+    import cv2
+
+    from pipeline.vision.flow import CameraModel, FlowConfig, measure_first_pass
+    from pipeline.vision.gyro_prior import GyroAttitude
+
+    rng = np.random.default_rng(6)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (240, 320)).astype(np.uint8), (0, 0), 1.5)
+    frames = [(k * 50_000_000, img) for k in range(40)]  # 2 s at 20 fps, the camera at rest
+    model = CameraModel(np.array([[200.0, 0, 159.5], [0, 200.0, 119.5], [0, 0, 1]]), np.zeros(5), np.eye(3))
+    t = np.arange(0, 2_100_000_000, 5_000_000, dtype=np.int64)
+    gyro = GyroAttitude.from_imu(t, np.zeros((t.size, 3)))
+    still_1s = np.array([[0, 1_000_000_000]], dtype=np.int64)
+    first = measure_first_pass(iter(frames), model, gyro, FlowConfig(), still=still_1s)
+    assert first.restart == 20 and len(first.rows) == 20  # pairs 0-1 ... 19-20 end inside the second
+    assert [r[1] for r in first.rows] == [k * 50_000_000 for k in range(1, 21)]
+    assert first.vignetting is None  # the image never moves
+    first = measure_first_pass(iter(frames), model, gyro, FlowConfig(), still=None)
+    assert first.restart == 0 and not first.rows
