@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 
 from pipeline.so3 import rotvec_to_matrix as _exp
-from pipeline.vision.rotation import plane_normal_equations, translation_for_normal
+from pipeline.vision.rotation import plane_normal_equations, rotation_angles, translation_for_normal
 
 
 @dataclass(frozen=True)
@@ -146,11 +146,11 @@ def keyframe_measurement(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist
     prior10 = R_c0c1_prior.T
     n_prior0 = None if normal_prior_c1 is None else prior10.T @ normal_prior_c1
 
-    # Each solution's angle from the gyro's rotation (from the trace, for all at once: trace(R P^T) =
-    # sum R * P), plus its normal's from the prior's where it has one; the first of equal scores wins.
+    # Each solution's angle from the gyro's rotation, plus its normal's from the prior's where it has
+    # one; the first of equal scores wins.
     Rs, ns = np.asarray(Rs), np.asarray(ns).reshape(count, 3)
     ref = n_prior0 if n_prior0 is not None else np.array([0.0, 0.0, 1.0])  # a downward camera
-    score = np.arccos(np.clip((np.einsum("kij,ij->k", Rs, prior10) - 1.0) / 2.0, -1.0, 1.0))
+    score = rotation_angles(Rs, prior10)
     score = score + np.where(np.linalg.norm(ns, axis=1) > 0.5, np.arccos(np.clip(np.abs(ns @ ref), -1.0, 1.0)), 0.0)
     best = int(np.argmin(score))
     U, _, Vt = np.linalg.svd(Rs[best])  # nearly degenerate (no parallax) decompositions are not quite orthonormal

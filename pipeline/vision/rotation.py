@@ -41,6 +41,13 @@ def _normal_from_angles(a: np.ndarray) -> np.ndarray:
     return n
 
 
+def rotation_angles(Rs: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Angles [rad] between each rotation of the stack ``Rs`` (k, 3, 3) and ``P``, from the trace
+    (trace(R P^T) = sum R * P, all at once): how a homography's solutions are compared with the
+    gyro's rotation (here and in pipeline.vision.keyframe)."""
+    return np.arccos(np.clip((np.einsum("kij,ij->k", Rs, P) - 1.0) / 2.0, -1.0, 1.0))
+
+
 def translation_for_normal(H: np.ndarray, R10: np.ndarray, n: np.ndarray) -> np.ndarray:
     """u = t/d of the plane homography ``H`` ~ R10 + u n^T for a given unit normal ``n``: H scaled to
     unit second singular value (d = 1, as cv2.decomposeHomographyMat scales it), its sign that of R10,
@@ -270,9 +277,9 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
     if not finite.any():
         return unusable
     prior10 = np.eye(3) if R_c0c1_prior is None else R_c0c1_prior.T
-    # Each solution's angle from the prior (from the trace, for all at once: trace(R P^T) = sum R * P),
-    # plus a little of its normal's angle from the prior's; the first of equal scores wins, as min did.
-    score = np.arccos(np.clip((np.einsum("kij,ij->k", Rs, prior10) - 1.0) / 2.0, -1.0, 1.0))
+    # Each solution's angle from the prior, plus a little of its normal's angle from the prior's; the
+    # first of equal scores wins, as min did.
+    score = rotation_angles(Rs, prior10)
     if normal_prior is not None:
         score = score + 0.05 * np.arccos(np.clip(ns @ normal_prior, -1.0, 1.0))
     best = int(np.argmin(np.where(finite, score, np.inf)))
