@@ -16,9 +16,10 @@ import numba
 import numpy as np
 
 
-def _scipy_rotation():
+def scipy_rotation():
     """scipy's ``Rotation``, imported on first use: scipy.spatial costs ~0.4 s to import, and the
-    readers (``flightfuse ingest``, ``inspect``) use only this module's products."""
+    readers (``flightfuse ingest``, ``inspect``) and the flow stage never need it (the estimators'
+    and the metrics' uses call this too)."""
     from scipy.spatial.transform import Rotation
 
     return Rotation
@@ -87,24 +88,33 @@ def quat_from_matrix(R: np.ndarray) -> np.ndarray:
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """Quaternions (..., 4) to rotation matrices (..., 3, 3)."""
     q = np.asarray(q, dtype=np.float64)
-    R = _scipy_rotation().from_quat(q.reshape(-1, 4), scalar_first=True).as_matrix()
+    R = scipy_rotation().from_quat(q.reshape(-1, 4), scalar_first=True).as_matrix()
     return R.reshape(q.shape[:-1] + (3, 3))
 
 
 def unit_quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """One unit quaternion (4,) to its rotation matrix, written out: the flow's per-frame priors
-    convert one quaternion at a time, where scipy's Rotation costs ~60 us a call and this ~3 us
+    convert one quaternion at a time, where scipy's Rotation costs ~60 us a call and this ~5 us
     (equal to rounding; the quaternion is normalised first, as scipy does)."""
     w, x, y, z = np.asarray(q, dtype=np.float64) / np.sqrt(float(np.dot(q, q)))
-    return np.array([[1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
-                     [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)],
-                     [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)]])
+    return unit_quat_matrix_scalars(float(w), float(x), float(y), float(z))
+
+
+@numba.njit(cache=True)
+def unit_quat_matrix_scalars(w, x, y, z):
+    """The rotation matrix (3, 3) of the unit quaternion (w, x, y, z) given as scalars: unit_quat_to_matrix's
+    and the numba loops' (gyro_prior's relative matrix) one copy of the formula."""
+    R = np.empty((3, 3))
+    R[0, 0], R[0, 1], R[0, 2] = 1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)
+    R[1, 0], R[1, 1], R[1, 2] = 2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)
+    R[2, 0], R[2, 1], R[2, 2] = 2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)
+    return R
 
 
 def quat_from_rotvec(v: np.ndarray) -> np.ndarray:
     """Exponential map: rotation vectors (..., 3) [rad] to quaternions (..., 4)."""
     v = np.asarray(v, dtype=np.float64)
-    q = _scipy_rotation().from_rotvec(v.reshape(-1, 3)).as_quat(scalar_first=True)
+    q = scipy_rotation().from_rotvec(v.reshape(-1, 3)).as_quat(scalar_first=True)
     return q.reshape(v.shape[:-1] + (4,))
 
 
@@ -153,7 +163,7 @@ def quat_angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def quat_to_euler_zyx(q: np.ndarray) -> np.ndarray:
     """Roll, pitch, yaw [rad] (intrinsic z-y'-x'': yaw about world up, then pitch, then roll)."""
     q = np.asarray(q, dtype=np.float64)
-    eul = _scipy_rotation().from_quat(q.reshape(-1, 4), scalar_first=True).as_euler("ZYX")
+    eul = scipy_rotation().from_quat(q.reshape(-1, 4), scalar_first=True).as_euler("ZYX")
     return eul[:, ::-1].reshape(q.shape[:-1] + (3,))
 
 

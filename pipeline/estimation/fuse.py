@@ -13,7 +13,7 @@ from pipeline.calib.vibration import gyro_white_in_motion
 from pipeline.estimation.ahrs import AhrsConfig, run_ahrs
 from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, run_filter
 from pipeline.estimation.smoother import combine_two_filters, run_backward
-from pipeline.so3 import _scipy_rotation, integrate_gyro, interpolate_quaternions, quat_from_matrix, quat_to_matrix, shortest_arc
+from pipeline.so3 import scipy_rotation, integrate_gyro, interpolate_quaternions, quat_from_matrix, quat_to_matrix, shortest_arc
 
 
 #: The horizon [s] over which a warm-up drift seen during the still start sets the extra bias random
@@ -115,7 +115,7 @@ def initialise(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, truth_q0: 
     up_b = f / np.linalg.norm(f)
     R_tilt = shortest_arc(np.array([0.0, 0.0, 1.0]), up_b)  # body up -> world up, yaw arbitrary
     if truth_q0 is not None:
-        Rotation = _scipy_rotation()
+        Rotation = scipy_rotation()
         # The rotation about world up that best takes R_tilt onto the truth (not Euler yaw angles,
         # which are undefined for an IMU mounted x up: EuRoC's, at gimbal lock in ZYX).
         dR = Rotation.from_quat(truth_q0, scalar_first=True).as_matrix() @ R_tilt.T
@@ -433,14 +433,14 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
 
 def attitude_errors(q_est: np.ndarray, q_true: np.ndarray) -> np.ndarray:
     """Body-frame error rotation vectors log(R_true^T R_est) (n, 3) [rad]."""
-    Rotation = _scipy_rotation()
+    Rotation = scipy_rotation()
     Re = Rotation.from_quat(q_est, scalar_first=True)
     Rt = Rotation.from_quat(q_true, scalar_first=True)
     return (Rt.inv() * Re).as_rotvec()
 
 
 def euler_errors(q_est: np.ndarray, q_true: np.ndarray) -> np.ndarray:
-    Rotation = _scipy_rotation()
+    Rotation = scipy_rotation()
     e = Rotation.from_quat(q_est, scalar_first=True).as_euler("ZYX")[:, ::-1] - \
         Rotation.from_quat(q_true, scalar_first=True).as_euler("ZYX")[:, ::-1]
     return (e + np.pi) % (2 * np.pi) - np.pi
@@ -450,7 +450,7 @@ def tilt_errors(q_est: np.ndarray, q_true: np.ndarray) -> np.ndarray:
     """Inclination error [rad]: the angle between the estimated and the true vertical in the body
     frame, independent of heading (the figure AHRS papers report against motion capture, e.g. VQF's
     "inclination error" on BROAD)."""
-    Rotation = _scipy_rotation()
+    Rotation = scipy_rotation()
     up_e = Rotation.from_quat(q_est, scalar_first=True).inv().apply([0.0, 0.0, 1.0])
     up_t = Rotation.from_quat(q_true, scalar_first=True).inv().apply([0.0, 0.0, 1.0])
     return np.arccos(np.clip(np.sum(up_e * up_t, axis=1), -1.0, 1.0))
@@ -481,7 +481,7 @@ def truth_alignment(t_truth_ns: np.ndarray, q_truth: np.ndarray, t_ns: np.ndarra
     ~ w(t) + d dw/dt and a turning rate vector correlates with its derivative (measured on BROAD's
     trials, already aligned by their authors: 0.6-1.6 deg found without the search). The offset is
     reported, never applied to the truth."""
-    Rotation = _scipy_rotation()
+    Rotation = scipy_rotation()
     tt = np.asarray(t_truth_ns, dtype=np.int64)
     none = (np.eye(3), 0.0, 0, float("inf"), 0.0)
     if tt.size < 10:
@@ -534,7 +534,7 @@ def rest_tilt_residual(t_ns: np.ndarray, accel: np.ndarray, segs, t_truth_ns: np
     the truth's vertical in its body axes there: at rest the accelerometer reads the vertical in the
     IMU's own axes, an independent check of how the truth's axes sit on the IMU's (None: no rest
     covered by the truth)."""
-    Rotation = _scipy_rotation()
+    Rotation = scipy_rotation()
     angles = []
     for sg in segs:
         mid = (sg.start_ns + sg.end_ns) // 2
@@ -563,7 +563,7 @@ def metrics(t_ns, q_est, q_true, P_att=None, truth_sigma_deg: float = TRUTH_SIGM
     x/y components: what gravity observes, heading left out), each with the share inside its 95 %
     bound. The truth's own error (``truth_sigma_deg``, isotropic) is added to P_att: NEES compares
     the estimate with a reference that is itself uncertain."""
-    Rotation = _scipy_rotation()
+    Rotation = scipy_rotation()
     e_rpy = np.degrees(euler_errors(q_est, q_true))
     e_vec = attitude_errors(q_est, q_true)
     total = np.degrees(np.linalg.norm(e_vec, axis=1))

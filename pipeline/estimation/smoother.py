@@ -31,7 +31,7 @@ import numpy as np
 
 from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, _tilt_floor, exp_coefficients, run_filter
 from pipeline.executor import usable_cpus
-from pipeline.so3 import _scipy_rotation
+from pipeline.so3 import scipy_rotation
 
 
 UNKNOWN_HEADING_VAR = 1e4  # [rad^2]: no heading information (1e8 times a 1-deg variance)
@@ -58,7 +58,7 @@ def reverse_flow(flow: dict | None) -> dict | None:
     """The flow pairs as the backward filter sees them (time reversed, rotations inverted)."""
     if flow is None:
         return None
-    R01 = _scipy_rotation().from_rotvec(np.array(flow["rotvec"], dtype=float).reshape(-1, 3)).as_matrix()  # a copy: scipy refuses read-only views
+    R01 = scipy_rotation().from_rotvec(np.array(flow["rotvec"], dtype=float).reshape(-1, 3)).as_matrix()  # a copy: scipy refuses read-only views
     cov = _conjugated(R01, np.ascontiguousarray(flow["cov"], dtype=float))
     out = {"t0_ns": -np.asarray(flow["t1_ns"], dtype=np.int64), "t1_ns": -np.asarray(flow["t0_ns"], dtype=np.int64),
            "rotvec": -np.asarray(flow["rotvec"], dtype=float), "cov": cov, "ok": np.asarray(flow["ok"], dtype=bool)}

@@ -8,7 +8,7 @@ import numba
 import numpy as np
 
 from pipeline.so3 import (integrate_gyro, quat_conjugate, quat_mul_scalars, quat_multiply, quat_to_rotvec, shortest_arc,
-                          unit_quat_to_matrix)
+                          unit_quat_matrix_scalars, unit_quat_to_matrix)
 
 
 @dataclass
@@ -75,12 +75,7 @@ def _relative_matrix(t_ref: np.ndarray, q_ref: np.ndarray, t0: np.int64, t1: np.
     q = _interpolate(t_ref, q_ref, np.array([t0, t1], dtype=np.int64))
     w, x, y, z = quat_mul_scalars(q[0, 0], -q[0, 1], -q[0, 2], -q[0, 3], q[1, 0], q[1, 1], q[1, 2], q[1, 3])
     n = np.sqrt(w * w + x * x + y * y + z * z)
-    w, x, y, z = w / n, x / n, y / n, z / n
-    R = np.empty((3, 3))
-    R[0, 0], R[0, 1], R[0, 2] = 1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)
-    R[1, 0], R[1, 1], R[1, 2] = 2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)
-    R[2, 0], R[2, 1], R[2, 2] = 2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)
-    return R
+    return unit_quat_matrix_scalars(w / n, x / n, y / n, z / n)
 
 
 def static_bias(t_ns: np.ndarray, gyro: np.ndarray, seconds: float = 2.0) -> np.ndarray:
