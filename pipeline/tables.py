@@ -15,6 +15,7 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -43,6 +44,35 @@ TRUTH_UNITS: dict[str, str] = {
     "py": "m",
     "pz": "m",
 }
+
+
+_NUMPY_TYPES = {pa.int8(): np.int8, pa.int16(): np.int16, pa.int32(): np.int32, pa.int64(): np.int64,
+                pa.uint8(): np.uint8, pa.uint16(): np.uint16, pa.uint32(): np.uint32, pa.uint64(): np.uint64,
+                pa.float32(): np.float32, pa.float64(): np.float64}
+
+
+def column_values(table: pa.Table, name: str) -> np.ndarray:
+    """A numeric or boolean column of ``table`` as a numpy array (a copy when it spans several chunks).
+
+    Why not ``ChunkedArray.to_numpy``: pyarrow imports pandas on its first call (0.25-0.3 s, paid by
+    every ``flightfuse flow`` process, which has no other use for pandas). A primitive column without
+    nulls is its data buffer; a boolean one is bit-packed, so it goes through a cast to uint8; anything
+    else through pyarrow's own conversion."""
+    parts = []
+    for chunk in table.column(name).chunks:
+        dtype = _NUMPY_TYPES.get(chunk.type)
+        if dtype is not None and chunk.null_count == 0:
+            parts.append(np.frombuffer(chunk.buffers()[1], dtype, len(chunk), chunk.offset * np.dtype(dtype).itemsize))
+        elif pa.types.is_boolean(chunk.type) and chunk.null_count == 0:
+            import pyarrow.compute as pc
+
+            as_bytes = pc.cast(chunk, pa.uint8())
+            parts.append(np.frombuffer(as_bytes.buffers()[1], np.uint8, len(as_bytes), as_bytes.offset).astype(bool))
+        else:
+            parts.append(chunk.to_numpy(zero_copy_only=False))
+    if not parts:
+        return table.column(name).to_numpy()
+    return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
 
 def with_units(schema: pa.Schema, units: Mapping[str, str], frames: Mapping[str, str] | None = None) -> pa.Schema:

@@ -17,7 +17,7 @@ from pipeline.calib.static_segments import static_segments
 from pipeline.errors import FlightfuseError
 from pipeline.executor import usable_cpus
 from pipeline.report.flow_plot import plot_flow_quality
-from pipeline.tables import atomic_path, write_table
+from pipeline.tables import atomic_path, column_values, write_table
 from pipeline.vision.decode import to_gray
 from pipeline.vision.flow import CameraModel, FlowConfig, finish_flow, measure_first_pass, measure_pairs
 from pipeline.vision.gyro_prior import GyroAttitude, TiltPrior, initial_tilt, static_bias
@@ -108,9 +108,9 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
     model = CameraModel.from_camchain(cam)
     # ParquetFile.read, not read_table: the latter imports pyarrow.dataset and pandas (0.4 s a process).
     imu = pq.ParquetFile(flight / "imu.parquet").read(columns=["t_ns", *IMU_AXES])
-    t = imu.column("t_ns").to_numpy()
-    g = np.column_stack([imu.column(c).to_numpy() for c in IMU_AXES[:3]])
-    a = np.column_stack([imu.column(c).to_numpy() for c in IMU_AXES[3:]])
+    t = column_values(imu, "t_ns")
+    g = np.column_stack([column_values(imu, c) for c in IMU_AXES[:3]])
+    a = np.column_stack([column_values(imu, c) for c in IMU_AXES[3:]])
     gyro = GyroAttitude.from_imu(t, g, static_bias(t, g))
     tilt = None
     if initial_tilt(t, a) is not None:
@@ -191,7 +191,7 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
     write_table(pa.table(cols), out / "flow.parquet", FLOW_UNITS, metadata=summary)
     with atomic_path(out / "flow_quality.png", suffix=".png") as tmp:
         table = pq.ParquetFile(out / "flow.parquet").read()
-        plot_flow_quality({c: table.column(c).to_numpy() for c in table.column_names if c not in ("method", "reason")}, tmp)
+        plot_flow_quality({c: column_values(table, c) for c in table.column_names if c not in ("method", "reason")}, tmp)
     return summary
 
 
