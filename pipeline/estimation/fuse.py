@@ -13,6 +13,7 @@ from pipeline.calib.vibration import gyro_white_in_motion
 from pipeline.estimation.ahrs import AhrsConfig, run_ahrs
 from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, run_filter
 from pipeline.estimation.smoother import combine_two_filters, run_backward
+from pipeline.constants import GRAVITY
 from pipeline.so3 import scipy_rotation, integrate_gyro, interpolate_quaternions, quat_from_matrix, quat_to_matrix, shortest_arc
 
 
@@ -329,6 +330,58 @@ def accel_bias_from_flight(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray
     return None
 
 
+CAMERA_BIAS_MIN_UPDATES = 20  # camera tilt updates a camera-only pass needs for its vertical to count
+ACCEL_BIAS_VERTICAL_SD = 0.02  # [m/s^2] the bias along the vertical from |f| - g at rest (local g unknown)
+
+
+def _cross_matrix(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def accel_bias_from_camera(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, su: FilterSetup,
+                           config: FilterConfig, flow: dict | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """The accelerometer bias (3,) [m/s^2, body] and its covariance (3, 3) from the camera's vertical:
+    the filter run without gravity (flow, zero-rate and the ground plane's normal only), forward and then
+    backward from the forward's end, gives roll and pitch at the still start (backward) and at a still
+    end (forward) that no accelerometer reading has touched; there the specific force is
+    R^T e_z g + b_a, so b_a = mean(f - R^T e_z g). The two ends are averaged; the covariance is the
+    start's tilt covariance mapped to specific force (g^2 [u]x P [u]x^T), plus
+    ACCEL_BIAS_VERTICAL_SD along the vertical. None without a still start or with fewer than
+    CAMERA_BIAS_MIN_UPDATES camera tilt updates.
+
+    Why: the first pass (accel_bias_from_flight) learns the bias from gravity updates, which carry
+    every acceleration that passes the gates; a multirotor wandering in gusts for 150 s leaves a mean
+    of a few hundredths of m/s^2 there (0.04 / 0.06 m/s^2 on a simulated drag-and-wind flight, 0.4 deg
+    of tilt at both ends). The camera's vertical has errors of its own (the climb and descent, where
+    the flow is poor, lie between the normals and the ends), independent of those: estimate_all
+    combines the two by their covariances."""
+    if flow is None or su.init.static_s <= 0 or not (config.use_accel and config.estimate_accel_bias):
+        return None
+    cfg = dataclasses.replace(config, use_accel=False, estimate_accel_bias=False)
+    fwd = run_filter(t_ns, gyro, accel, su.init.R0, su.init.bias, su.P0, su.noise, cfg, flow, su.still)
+    if fwd.camera_tilt_used < CAMERA_BIAS_MIN_UPDATES:
+        return None
+    bwd = run_backward(t_ns, gyro, accel, fwd.R[-1].copy(), fwd.bias[-1].copy(), fwd.covariance(-1)[:6, :6].copy(),
+                       su.noise, cfg, flow, su.still)
+    ends = [(su.segs[0], bwd)]
+    if len(su.segs) > 1 and su.segs[-1].stop >= t_ns.size:
+        ends.append((su.segs[-1], fwd))
+    up = np.array([0.0, 0.0, 1.0])
+    b = np.mean([(accel[sg.start:sg.stop] - GRAVITY * res.R[sg.start:sg.stop, 2, :]).mean(axis=0) for sg, res in ends],
+                axis=0)  # R[:, 2, :] = R^T e_z, world up in the body axes
+    up_b = bwd.R[su.segs[0].start].T @ up
+    ux = _cross_matrix(up_b)
+    P = GRAVITY**2 * ux @ bwd.covariance(su.segs[0].start)[0:3, 0:3] @ ux.T + np.outer(up_b, up_b) * ACCEL_BIAS_VERTICAL_SD**2
+    return b, P
+
+
+def combine_estimates(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Two independent Gaussian estimates (mean, covariance) of one vector combined by information."""
+    Ia, Ib = np.linalg.inv(a[1]), np.linalg.inv(b[1])
+    P = np.linalg.inv(Ia + Ib)
+    return P @ (Ia @ a[0] + Ib @ b[0]), 0.5 * (P + P.T)
+
+
 def _entry(res) -> tuple:
     P = res.covariances(slice(0, 3))
     sig = np.sqrt(np.maximum(np.stack([P[:, 0, 0], P[:, 1, 1], P[:, 2, 2]], axis=1), 0.0))
@@ -372,9 +425,18 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
         # Offline, the forward filter starts from the accelerometer bias the flight's first turns found
         # (re-levelled with it): its prior twice the first pass's covariance, as those data are used again.
         found = accel_bias_from_flight(t_ns, gyro_f, accel, su, cfg, flow)
+        from_camera = accel_bias_from_camera(t_ns, gyro_f, accel, su, cfg, flow)
         R0_f, ba0, P_ba0 = init.R0, None, None
-        if found is not None:
-            ba0, P_ba0 = found[0], 2.0 * found[1]
+        if found is not None or from_camera is not None:
+            if found is None:
+                ba0, P_ba = from_camera
+            elif from_camera is None:
+                ba0, P_ba = found[0], found[1]
+            else:
+                # The gravity updates' estimate and the camera's vertical's, whose errors come from
+                # different things (accelerations; the flow's gaps near the ground).
+                ba0, P_ba = combine_estimates((found[0], found[1]), from_camera)
+            P_ba0 = 2.0 * P_ba
             R0_f = initialise(t_ns, gyro, accel, truth_q0, su.segs, accel_bias=ba0).R0
         res = run_filter(t_ns, gyro_f, accel, R0_f, init.bias, P0, noise, cfg, flow, still, accel_bias0=ba0,
                          accel_bias_cov0=P_ba0)
@@ -394,6 +456,7 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
             info["fused"]["accel_bias_m_s2"] = {
                 "start": [round(float(v), 4) for v in res.accel_bias[0]],
                 "start_from_first_s": None if found is None else round(found[2], 1),
+                "start_from_camera_vertical": from_camera is not None,
                 "end": [round(float(v), 4) for v in res.accel_bias[-1]], "frame": "body (FLU)"}
         if gs is not None:
             info["fused"]["gyro_scale_from_flow"] = {
@@ -401,7 +464,7 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                 "pairs": gs.pairs, "applied": [bool(v) for v in gs.applied]}
         R_end, b_end, P_end, source = final_prior(t_ns, gyro_f, accel, res, noise, su.segs)
         ba_end, P_ba_end = None, None
-        if source == "motionless end" and found is not None:
+        if source == "motionless end" and ba0 is not None:
             # A still end takes the bias for tilt as the start does. The backward pass starts from the
             # forward's final estimate (the whole flight's), twice its covariance, the end re-levelled
             # with it: the passes then share that estimate, which the combination's six states leave out.

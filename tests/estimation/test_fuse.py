@@ -285,3 +285,46 @@ def test_the_camera_tilt_update_leaves_the_accelerometer_bias_alone():
     _apply_estimating(R3, b3, P3, y, C, Sy, 1e9, 9)
     np.testing.assert_allclose(P3, P1, atol=1e-18)
     np.testing.assert_allclose(b3, b1, atol=1e-15)
+
+
+def test_the_cameras_vertical_finds_the_accelerometer_bias_where_accelerations_mislead_gravity():
+    """A multirotor in a gusty wind (rotor drag): gravity's estimate of the accelerometer bias carries
+    the accelerations' mean; the camera's vertical carried back to the still start by the flow does not."""
+    from pipeline.estimation.fuse import accel_bias_from_camera, filter_setup
+    from pipeline.sim.trajectory import SurveyPlan, windy_survey_flight
+    from pipeline.so3 import matrix_to_rotvec, quat_from_matrix
+
+    plan = SurveyPlan(duration_s=150.0, altitude_m=25.0, static_start_s=15.0)
+    traj = windy_survey_flight(plan, np.random.default_rng(1))
+    rng = np.random.default_rng(2)
+    t = np.arange(0.0, plan.duration_s, 1.0 / 200.0)
+    t_ns = np.round(t * 1e9).astype(np.int64)
+    R_true = traj.rotation(t)
+    bias = np.array([0.08, -0.06, 0.03])
+    gyro = traj.angular_velocity(t) + rng.normal(0, 2e-4 * np.sqrt(200.0), (t.size, 3))
+    accel = traj.specific_force(t, R_true) + bias + rng.normal(0, 0.02, (t.size, 3))
+    # Flow pairs at 20 Hz (0.003 deg noise) and the camera's vertical at 2 Hz in flight (0.2 deg).
+    i0 = np.arange(0, t.size - 10, 10)
+    rel = np.array([matrix_to_rotvec(R_true[a].T @ R_true[a + 10]) for a in i0])
+    sf = np.radians(0.003)
+    flow = {"t0_ns": t_ns[i0], "t1_ns": t_ns[i0 + 10], "rotvec": rel + rng.normal(0, sf, rel.shape),
+            "cov": np.tile(np.eye(3) * sf**2, (i0.size, 1, 1)), "ok": np.ones(i0.size, bool)}
+    k = np.nonzero((t > plan.static_start_s + 20.0) & (t < plan.duration_s - 30.0) & (np.arange(t.size) % 100 == 0))[0]
+    up = np.einsum("nji,j->ni", R_true[k], [0.0, 0.0, 1.0])
+    sd = np.radians(0.2)
+    up = up + np.cross(rng.normal(0, sd, (k.size, 3)), up)
+    up /= np.linalg.norm(up, axis=1, keepdims=True)
+    cam = flow | {"up_t_ns": t_ns[k], "up": up, "up_cov": np.array([sd**2 * (np.eye(3) - np.outer(u, u)) for u in up])}
+    su = filter_setup(t_ns, gyro, accel, GyroNoise(2e-4, 1e-5), quat_from_matrix(R_true[0]))
+    found = accel_bias_from_camera(t_ns, gyro, accel, su, FilterConfig(), cam)
+    assert found is not None
+    b, P = found
+    sigma = np.sqrt(np.diag(P))
+    print(b, sigma)
+    # Measured: [0.084, -0.082, 0.030], sigma 0.017 / 0.017 / 0.020: the still start alone takes the
+    # horizontal 0.1 m/s^2 for 0.6 deg of tilt; the camera's vertical leaves a quarter of it.
+    assert np.linalg.norm((b - bias)[:2]) < 0.3 * np.linalg.norm(bias[:2])
+    assert abs(b[2] - bias[2]) < 0.01  # along the vertical: |f| - g at rest
+    assert np.all(np.abs(b - bias) < 3.0 * sigma)  # its covariance says so
+    # Without the camera's vertical there is nothing to anchor the tilt: no estimate.
+    assert accel_bias_from_camera(t_ns, gyro, accel, su, FilterConfig(), flow) is None
