@@ -6,6 +6,9 @@ that both see the machine's same moments; wall time and peak RSS from /usr/bin/t
     python benchmarks/bench_flow_process.py [FLIGHT_DIR] [--runs 2]   (default: data/flights/flight)
 
 Each run gets a fresh folder with the flight's inputs linked (the flow stage writes its outputs there).
+This VM's speed swings by up to 40 % within minutes (the plain loop alone took 38-55 s in one series),
+so after the runs the ratio of the medians and of the best runs (timeit's rule: the least disturbed
+run is the closest to the code's own cost) are printed as well.
 """
 
 from __future__ import annotations
@@ -52,12 +55,13 @@ def timed(cmd: list[str]) -> tuple[float, float]:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("flight", nargs="?", type=Path, default=Path("data/flights/flight"))
-    ap.add_argument("--runs", type=int, default=2)
+    ap.add_argument("--runs", type=int, default=5)
     args = ap.parse_args()
     exe = str(Path(sys.executable).with_name("flightfuse"))
     with tempfile.TemporaryDirectory() as tmp:
         script = Path(tmp) / "plain_loop.py"
         script.write_text(PLAIN_LOOP)
+        times = []
         for k in range(args.runs):
             work = Path(tmp) / f"flight{k}"
             work.mkdir()
@@ -66,8 +70,14 @@ def main() -> None:
             ours, ours_mb = timed([exe, "flow", str(work), "-q"])
             plain, plain_mb = timed([sys.executable, str(script), str(args.flight / "frames.parquet")])
             print(f"run {k + 1}: flightfuse flow {ours:.1f} s / {ours_mb:.0f} MB, plain loop {plain:.1f} s / "
-                  f"{plain_mb:.0f} MB: {plain / ours:.2f}x")
+                  f"{plain_mb:.0f} MB: {plain / ours:.2f}x", flush=True)
+            times.append((ours, plain))
             shutil.rmtree(work)
+        ours_t, plain_t = (sorted(x) for x in zip(*times))
+        med = lambda v: 0.5 * (v[(len(v) - 1) // 2] + v[len(v) // 2])  # noqa: E731
+        print(f"median: flightfuse flow {med(ours_t):.1f} s, plain loop {med(plain_t):.1f} s: {med(plain_t) / med(ours_t):.2f}x; "
+              f"best: {ours_t[0]:.1f} s, {plain_t[0]:.1f} s: {plain_t[0] / ours_t[0]:.2f}x; per run "
+              f"{min(p / o for o, p in times):.2f}-{max(p / o for o, p in times):.2f}x")
 
 
 if __name__ == "__main__":
