@@ -331,6 +331,7 @@ def accel_bias_from_flight(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray
 
 
 CAMERA_BIAS_MIN_UPDATES = 20  # camera tilt updates a camera-only pass needs for its vertical to count
+CAMERA_BIAS_WINDOW_S = 60.0  # of ground normals each end's camera-only passes reach into the flight [s]
 ACCEL_BIAS_VERTICAL_SD = 0.02  # [m/s^2] the bias along the vertical from |f| - g at rest (local g unknown)
 
 
@@ -338,16 +339,29 @@ def _cross_matrix(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
+def _flow_within(flow: dict, t_lo: int, t_hi: int) -> dict:
+    """The flow pairs and camera tilt events that lie inside [t_lo, t_hi] [ns]."""
+    m = (flow["t0_ns"] >= t_lo) & (flow["t1_ns"] <= t_hi)
+    out = {k: flow[k][m] for k in ("t0_ns", "t1_ns", "rotvec", "cov", "ok")}
+    if "up_t_ns" in flow:
+        u = (flow["up_t_ns"] >= t_lo) & (flow["up_t_ns"] <= t_hi)
+        out |= {k: flow[k][u] for k in ("up_t_ns", "up", "up_cov")}
+    return out
+
+
 def accel_bias_from_camera(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, su: FilterSetup,
                            config: FilterConfig, flow: dict | None) -> tuple[np.ndarray, np.ndarray] | None:
     """The accelerometer bias (3,) [m/s^2, body] and its covariance (3, 3) from the camera's vertical:
-    the filter run without gravity (flow, zero-rate and the ground plane's normal only), forward and then
-    backward from the forward's end, gives roll and pitch at the still start (backward) and at a still
-    end (forward) that no accelerometer reading has touched; there the specific force is
-    R^T e_z g + b_a, so b_a = mean(f - R^T e_z g). The two ends are averaged; the covariance is the
-    start's tilt covariance mapped to specific force (g^2 [u]x P [u]x^T), plus
-    ACCEL_BIAS_VERTICAL_SD along the vertical. None without a still start or with fewer than
-    CAMERA_BIAS_MIN_UPDATES camera tilt updates.
+    the filter run without gravity (flow, zero-rate and the ground plane's normal only) gives roll and
+    pitch at the still start and at a still end that no accelerometer reading has touched; there the
+    specific force is R^T e_z g + b_a, so b_a = mean(f - R^T e_z g). The start's attitude comes from a
+    forward and then a backward pass over the flight up to CAMERA_BIAS_WINDOW_S past its first ground
+    normal; a still end's from a backward pass from it (levelled by gravity, 2 deg) over the flight's
+    last CAMERA_BIAS_WINDOW_S of normals, then forward again: so the cost does not grow with the
+    flight. Where the two windows overlap, the forward pass runs over the whole flight and gives the
+    end as well. The two ends are averaged; the covariance is the start's tilt covariance mapped to specific
+    force (g^2 [u]x P [u]x^T), plus ACCEL_BIAS_VERTICAL_SD along the vertical. None without a still
+    start or with fewer than CAMERA_BIAS_MIN_UPDATES camera tilt updates at the start.
 
     Why: the first pass (accel_bias_from_flight) learns the bias from gravity updates, which carry
     every acceleration that passes the gates; a multirotor wandering in gusts for 150 s leaves a mean
@@ -357,21 +371,49 @@ def accel_bias_from_camera(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray
     combines the two by their covariances."""
     if flow is None or su.init.static_s <= 0 or not (config.use_accel and config.estimate_accel_bias):
         return None
+    up_t = flow.get("up_t_ns")
+    if up_t is None or up_t.size < CAMERA_BIAS_MIN_UPDATES or not config.use_camera_tilt:
+        return None
     cfg = dataclasses.replace(config, use_accel=False, estimate_accel_bias=False)
-    fwd = run_filter(t_ns, gyro, accel, su.init.R0, su.init.bias, su.P0, su.noise, cfg, flow, su.still)
+    n = t_ns.size
+    window = int(CAMERA_BIAS_WINDOW_S * 1e9)
+    up = np.array([0.0, 0.0, 1.0])
+    # The still start: forward, then backward from the forward's end; over the whole flight where the
+    # two ends' windows overlap (a short flight: the same passes, half the work).
+    k_s = min(int(np.searchsorted(t_ns, up_t.min() + window)) + 1, n)
+    k_e = max(int(np.searchsorted(t_ns, up_t.max() - window)) - 1, 0)
+    if k_e <= k_s:
+        k_s = n
+    fl_s = _flow_within(flow, t_ns[0], t_ns[k_s - 1])
+    fwd = run_filter(t_ns[:k_s], gyro[:k_s], accel[:k_s], su.init.R0, su.init.bias, su.P0, su.noise, cfg, fl_s,
+                     su.still[:k_s])
     if fwd.camera_tilt_used < CAMERA_BIAS_MIN_UPDATES:
         return None
-    bwd = run_backward(t_ns, gyro, accel, fwd.R[-1].copy(), fwd.bias[-1].copy(), fwd.covariance(-1)[:6, :6].copy(),
-                       su.noise, cfg, flow, su.still)
-    ends = [(su.segs[0], bwd)]
-    if len(su.segs) > 1 and su.segs[-1].stop >= t_ns.size:
-        ends.append((su.segs[-1], fwd))
-    up = np.array([0.0, 0.0, 1.0])
-    b = np.mean([(accel[sg.start:sg.stop] - GRAVITY * res.R[sg.start:sg.stop, 2, :]).mean(axis=0) for sg, res in ends],
-                axis=0)  # R[:, 2, :] = R^T e_z, world up in the body axes
-    up_b = bwd.R[su.segs[0].start].T @ up
+    bwd = run_backward(t_ns[:k_s], gyro[:k_s], accel[:k_s], fwd.R[-1].copy(), fwd.bias[-1].copy(),
+                       fwd.covariance(-1)[:6, :6].copy(), su.noise, cfg, fl_s, su.still[:k_s])
+    seg0 = su.segs[0]
+    ends = [(accel[seg0.start:seg0.stop], bwd.R[seg0.start:seg0.stop])]  # (specific force, attitude) at rest
+    last = su.segs[-1]
+    if len(su.segs) > 1 and last.stop >= n:
+        if k_s >= n:
+            ends.append((accel[last.start:last.stop], fwd.R[last.start:last.stop]))  # one window: the whole flight
+        else:
+            # The still end: backward from it over the last minute of normals, then forward to it.
+            fl_e = _flow_within(flow, t_ns[k_e], t_ns[-1])
+            f_end = accel[last.start:last.stop].mean(axis=0)
+            R_end = shortest_arc(np.array([0.0, 0.0, 1.0]), f_end / np.linalg.norm(f_end))
+            P_end = np.zeros((6, 6))
+            P_end[0:3, 0:3] = np.diag([np.radians(2.0) ** 2] * 2 + [np.radians(1.0) ** 2])  # level: body ~ world
+            P_end[3:6, 3:6] = np.eye(3) * max(su.noise.bias_instability, 1e-4) ** 2
+            back = run_backward(t_ns[k_e:], gyro[k_e:], accel[k_e:], R_end, gyro[last.start:last.stop].mean(axis=0),
+                                P_end, su.noise, cfg, fl_e, su.still[k_e:])
+            fwd_e = run_filter(t_ns[k_e:], gyro[k_e:], accel[k_e:], back.R[0].copy(), back.bias[0].copy(),
+                               back.covariance(0)[:6, :6].copy(), su.noise, cfg, fl_e, su.still[k_e:])
+            ends.append((accel[last.start:last.stop], fwd_e.R[last.start - k_e:last.stop - k_e]))
+    b = np.mean([(f - GRAVITY * R[:, 2, :]).mean(axis=0) for f, R in ends], axis=0)  # R[:, 2, :] = R^T e_z
+    up_b = bwd.R[seg0.start].T @ up
     ux = _cross_matrix(up_b)
-    P = GRAVITY**2 * ux @ bwd.covariance(su.segs[0].start)[0:3, 0:3] @ ux.T + np.outer(up_b, up_b) * ACCEL_BIAS_VERTICAL_SD**2
+    P = GRAVITY**2 * ux @ bwd.covariance(seg0.start)[0:3, 0:3] @ ux.T + np.outer(up_b, up_b) * ACCEL_BIAS_VERTICAL_SD**2
     return b, P
 
 

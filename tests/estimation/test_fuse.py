@@ -287,7 +287,7 @@ def test_the_camera_tilt_update_leaves_the_accelerometer_bias_alone():
     np.testing.assert_allclose(b3, b1, atol=1e-15)
 
 
-def test_the_cameras_vertical_finds_the_accelerometer_bias_where_accelerations_mislead_gravity():
+def test_the_cameras_vertical_finds_the_accelerometer_bias_where_accelerations_mislead_gravity(monkeypatch):
     """A multirotor in a gusty wind (rotor drag): gravity's estimate of the accelerometer bias carries
     the accelerations' mean; the camera's vertical carried back to the still start by the flow does not."""
     from pipeline.estimation.fuse import accel_bias_from_camera, filter_setup
@@ -326,5 +326,14 @@ def test_the_cameras_vertical_finds_the_accelerometer_bias_where_accelerations_m
     assert np.linalg.norm((b - bias)[:2]) < 0.3 * np.linalg.norm(bias[:2])
     assert abs(b[2] - bias[2]) < 0.01  # along the vertical: |f| - g at rest
     assert np.all(np.abs(b - bias) < 3.0 * sigma)  # its covariance says so
+    # A long flight's passes reach only a window into it from each end (here 15 s of normals, so the
+    # two windows do not meet): the same answer from a fraction of the flight.
+    import pipeline.estimation.fuse as fuse
+
+    monkeypatch.setattr(fuse, "CAMERA_BIAS_WINDOW_S", 15.0)
+    b_w, P_w = accel_bias_from_camera(t_ns, gyro, accel, su, FilterConfig(), cam)
+    print(b_w, np.sqrt(np.diag(P_w)))
+    assert np.linalg.norm((b_w - bias)[:2]) < 0.3 * np.linalg.norm(bias[:2])
+    assert np.all(np.abs(b_w - bias) < 3.0 * np.sqrt(np.diag(P_w)))
     # Without the camera's vertical there is nothing to anchor the tilt: no estimate.
     assert accel_bias_from_camera(t_ns, gyro, accel, su, FilterConfig(), flow) is None
