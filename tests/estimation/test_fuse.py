@@ -150,22 +150,12 @@ def test_the_cameras_vertical_holds_the_tilt_where_the_accelerometer_misleads():
     from pipeline.so3 import quat_from_matrix, quat_to_matrix
 
     plan = SurveyPlan(duration_s=150.0, altitude_m=25.0, static_start_s=15.0)
-    traj = figure_eight_flight(plan, np.random.default_rng(4))
     rng = np.random.default_rng(0)
-    t = np.arange(0.0, plan.duration_s, 1.0 / 200.0)
-    t_ns = np.round(t * 1e9).astype(np.int64)
-    R_true = traj.rotation(t)
-    gyro = traj.angular_velocity(t) + rng.normal(0, 2e-4 * np.sqrt(200.0), (t.size, 3))
-    accel = traj.specific_force(t, R_true) + rng.normal(0, 0.02, (t.size, 3))
+    t, t_ns, R_true, gyro, accel = _flight_imu(figure_eight_flight(plan, np.random.default_rng(4)), plan, rng)
     # The camera's vertical at 5 Hz in flight, 0.2 deg noise, with its covariance.
     k = np.nonzero((t > plan.static_start_s + 20.0) & (np.arange(t.size) % 40 == 0))[0]
-    up = np.einsum("nji,j->ni", R_true[k], [0.0, 0.0, 1.0])
-    sd = np.radians(0.2)
-    up = up + np.cross(rng.normal(0, sd, (k.size, 3)), up)
-    up /= np.linalg.norm(up, axis=1, keepdims=True)
-    cov = np.array([sd**2 * (np.eye(3) - np.outer(u, u)) for u in up])
     flow = {"t0_ns": np.zeros(0, np.int64), "t1_ns": np.zeros(0, np.int64), "rotvec": np.zeros((0, 3)),
-            "cov": np.zeros((0, 3, 3)), "ok": np.zeros(0, bool), "up_t_ns": t_ns[k], "up": up, "up_cov": cov}
+            "cov": np.zeros((0, 3, 3)), "ok": np.zeros(0, bool)} | _camera_vertical(t_ns, R_true, k, 0.2, rng)
     noise = GyroNoise(2e-4, 1e-5)
     P0 = np.diag([np.radians(0.5) ** 2] * 3 + [np.radians(0.05) ** 2] * 3)
     still = t < plan.static_start_s
@@ -188,6 +178,26 @@ def test_the_cameras_vertical_holds_the_tilt_where_the_accelerometer_misleads():
     assert tilt_rmse(without) > 0.6  # gravity takes the accelerations for tilt (measured 0.83 deg)
     assert tilt_rmse(with_cam) < 0.5 * tilt_rmse(without)
     assert with_cam.accel_used < without.accel_used  # in motion the camera's vertical supersedes gravity's
+
+
+def _flight_imu(traj, plan, rng, accel_bias=np.zeros(3)):
+    """A trajectory's IMU at 200 Hz (white gyro and accelerometer noise, an optional accelerometer
+    bias): t [s], t_ns, the true attitudes, gyro, accel."""
+    t = np.arange(0.0, plan.duration_s, 1.0 / 200.0)
+    R_true = traj.rotation(t)
+    gyro = traj.angular_velocity(t) + rng.normal(0, 2e-4 * np.sqrt(200.0), (t.size, 3))
+    accel = traj.specific_force(t, R_true) + accel_bias + rng.normal(0, 0.02, (t.size, 3))
+    return t, np.round(t * 1e9).astype(np.int64), R_true, gyro, accel
+
+
+def _camera_vertical(t_ns, R_true, k, sd_deg, rng) -> dict:
+    """The camera's vertical (world up in the body frame) at samples ``k``, ``sd_deg`` of noise, with
+    its covariance: the flow dict's tilt events."""
+    up = np.einsum("nji,j->ni", R_true[k], [0.0, 0.0, 1.0])
+    sd = np.radians(sd_deg)
+    up = up + np.cross(rng.normal(0, sd, (k.size, 3)), up)
+    up /= np.linalg.norm(up, axis=1, keepdims=True)
+    return {"up_t_ns": t_ns[k], "up": up, "up_cov": np.array([sd**2 * (np.eye(3) - np.outer(u, u)) for u in up])}
 
 
 def _survey_imu(bias_accel, scale_gyro=np.zeros(3), seed=0):
@@ -295,14 +305,9 @@ def test_the_cameras_vertical_finds_the_accelerometer_bias_where_accelerations_m
     from pipeline.so3 import matrix_to_rotvec, quat_from_matrix
 
     plan = SurveyPlan(duration_s=150.0, altitude_m=25.0, static_start_s=15.0)
-    traj = windy_survey_flight(plan, np.random.default_rng(1))
-    rng = np.random.default_rng(2)
-    t = np.arange(0.0, plan.duration_s, 1.0 / 200.0)
-    t_ns = np.round(t * 1e9).astype(np.int64)
-    R_true = traj.rotation(t)
     bias = np.array([0.08, -0.06, 0.03])
-    gyro = traj.angular_velocity(t) + rng.normal(0, 2e-4 * np.sqrt(200.0), (t.size, 3))
-    accel = traj.specific_force(t, R_true) + bias + rng.normal(0, 0.02, (t.size, 3))
+    rng = np.random.default_rng(2)
+    t, t_ns, R_true, gyro, accel = _flight_imu(windy_survey_flight(plan, np.random.default_rng(1)), plan, rng, bias)
     # Flow pairs at 20 Hz (0.003 deg noise) and the camera's vertical at 2 Hz in flight (0.2 deg).
     i0 = np.arange(0, t.size - 10, 10)
     rel = np.array([matrix_to_rotvec(R_true[a].T @ R_true[a + 10]) for a in i0])
@@ -310,11 +315,7 @@ def test_the_cameras_vertical_finds_the_accelerometer_bias_where_accelerations_m
     flow = {"t0_ns": t_ns[i0], "t1_ns": t_ns[i0 + 10], "rotvec": rel + rng.normal(0, sf, rel.shape),
             "cov": np.tile(np.eye(3) * sf**2, (i0.size, 1, 1)), "ok": np.ones(i0.size, bool)}
     k = np.nonzero((t > plan.static_start_s + 20.0) & (t < plan.duration_s - 30.0) & (np.arange(t.size) % 100 == 0))[0]
-    up = np.einsum("nji,j->ni", R_true[k], [0.0, 0.0, 1.0])
-    sd = np.radians(0.2)
-    up = up + np.cross(rng.normal(0, sd, (k.size, 3)), up)
-    up /= np.linalg.norm(up, axis=1, keepdims=True)
-    cam = flow | {"up_t_ns": t_ns[k], "up": up, "up_cov": np.array([sd**2 * (np.eye(3) - np.outer(u, u)) for u in up])}
+    cam = flow | _camera_vertical(t_ns, R_true, k, 0.2, rng)
     su = filter_setup(t_ns, gyro, accel, GyroNoise(2e-4, 1e-5), quat_from_matrix(R_true[0]))
     found = accel_bias_from_camera(t_ns, gyro, accel, su, FilterConfig(), cam)
     assert found is not None
