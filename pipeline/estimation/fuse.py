@@ -10,10 +10,10 @@ import numpy as np
 
 from pipeline.calib.static_segments import static_segments
 from pipeline.calib.vibration import gyro_white_in_motion
+from pipeline.constants import GRAVITY
 from pipeline.estimation.ahrs import AhrsConfig, run_ahrs
 from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, run_filter
 from pipeline.estimation.smoother import combine_two_filters, run_backward
-from pipeline.constants import GRAVITY
 from pipeline.so3 import scipy_rotation, integrate_gyro, interpolate_quaternions, quat_from_matrix, quat_to_matrix, shortest_arc
 
 
@@ -465,7 +465,8 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
             # The flow-informed filters see the gyro with its scale error removed.
             gyro_f = gyro / (1.0 + np.where(gs.applied, gs.scale, 0.0))
         # Offline, the forward filter starts from the accelerometer bias the flight's first turns found
-        # (re-levelled with it): its prior twice the first pass's covariance, as those data are used again.
+        # and the camera's vertical at its ends gives (re-levelled with it): its prior twice their
+        # covariance, as those data are used again.
         found = accel_bias_from_flight(t_ns, gyro_f, accel, su, cfg, flow)
         from_camera = accel_bias_from_camera(t_ns, gyro_f, accel, su, cfg, flow)
         R0_f, ba0, P_ba0 = init.R0, None, None
