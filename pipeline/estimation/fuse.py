@@ -368,7 +368,8 @@ def accel_bias_from_camera(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray
     of a few hundredths of m/s^2 there (0.04 / 0.06 m/s^2 on a simulated drag-and-wind flight, 0.4 deg
     of tilt at both ends). The camera's vertical has errors of its own (the climb and descent, where
     the flow is poor, lie between the normals and the ends), independent of those: estimate_all
-    combines the two by their covariances."""
+    combines the two by their covariances. Like the camera's tilt updates, it takes the ground for
+    level: a slope the flow's plane checks let through goes into the bias."""
     if flow is None or su.init.static_s <= 0 or not (config.use_accel and config.estimate_accel_bias):
         return None
     up_t = flow.get("up_t_ns")
