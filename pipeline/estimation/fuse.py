@@ -14,7 +14,7 @@ from pipeline.constants import GRAVITY
 from pipeline.estimation.ahrs import AhrsConfig, run_ahrs
 from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, run_filter
 from pipeline.estimation.smoother import combine_two_filters, run_backward
-from pipeline.so3 import scipy_rotation, integrate_gyro, interpolate_quaternions, quat_from_matrix, quat_to_matrix, shortest_arc
+from pipeline.so3 import scipy_rotation, integrate_gyro, interpolate_quaternions, quat_from_matrix, quat_to_matrix, shortest_arc, skew
 
 
 #: The horizon [s] over which a warm-up drift seen during the still start sets the extra bias random
@@ -335,10 +335,6 @@ CAMERA_BIAS_WINDOW_S = 60.0  # of ground normals each end's camera-only passes r
 ACCEL_BIAS_VERTICAL_SD = 0.02  # [m/s^2] the bias along the vertical from |f| - g at rest (local g unknown)
 
 
-def _cross_matrix(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
 def _flow_within(flow: dict, t_lo: int, t_hi: int) -> dict:
     """The flow pairs and camera tilt events that lie inside [t_lo, t_hi] [ns]."""
     m = (flow["t0_ns"] >= t_lo) & (flow["t1_ns"] <= t_hi)
@@ -413,7 +409,7 @@ def accel_bias_from_camera(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray
             ends.append((accel[last.start:last.stop], fwd_e.R[last.start - k_e:last.stop - k_e]))
     b = np.mean([(f - GRAVITY * R[:, 2, :]).mean(axis=0) for f, R in ends], axis=0)  # R[:, 2, :] = R^T e_z
     up_b = bwd.R[seg0.start].T @ up
-    ux = _cross_matrix(up_b)
+    ux = skew(up_b)
     P = GRAVITY**2 * ux @ bwd.covariance(seg0.start)[0:3, 0:3] @ ux.T + np.outer(up_b, up_b) * ACCEL_BIAS_VERTICAL_SD**2
     return b, P
 
