@@ -44,6 +44,7 @@ from pipeline.constants import GRAVITY
 CHI2_3_999 = 16.266  # 99.9 % quantile of chi-square with 3 dof
 CHI2_2_999 = 13.816  # with 2 dof (the gravity direction: a unit vector)
 CHANGE_WINDOWS = 5  # gravity windows in the steadiness test's reference (0.5 s at 0.1-s windows)
+
 HUBER_K = 2.0  # Huber's threshold on the normalised gravity innovation [sigma]
 
 
@@ -169,6 +170,16 @@ class FilterConfig:
     # forgets with adapt_weight_* per update and never passes this (Huber still down-weights single
     # outliers beyond it).
     adapt_cap: float = 25.0
+    # A sustained acceleration (rotor drag in a gust, a long bank) is common to every gravity window it
+    # spans, and taken for independent looks it moves the tilt and the accelerometer bias with the
+    # weight of all of them. With accel_burst_s > 0, in motion each window's noise variance is
+    # multiplied by the windows that passed the gates within about this correlation time [s] (a
+    # count decaying with it): a burst then weighs about one look per correlation time. Off: at 1 s
+    # it helped rotor drag in gusts (bench_fuse_dynamics, three unseen seeds: drag_wind's fused /
+    # imu_only 0.24/0.31/0.37 -> 0.20/0.24/0.26) and cost every flight whose accelerations are not
+    # sustained (the warm-up flights 1.23 -> 1.45 deg summed over five seeds; at 10 fps coupled 0.281 ->
+    # 0.293 deg, its smoother no longer below it; at 0.3-0.5 s the same trade).
+    accel_burst_s: float = 0.0
 
 
 @numba.njit(cache=True)
@@ -698,7 +709,8 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
          flow_scale_error, flow_floor, recover_after, recover_bias, still, q_white, tilt_floor2,
          adapt_on, adapt_w_accel, adapt_w_flow, accel_gate, accel_change_gate, adapt_cap, n_long, change_gate_long,
          long_span_s,
-         cam_t, cam_up, cam_cov, cam_floor2, cam_gate, cam_hold_ns, tilt_rate_gate, cam_n_est, Rs, bs, Ps, bas):
+         cam_t, cam_up, cam_cov, cam_floor2, cam_gate, cam_hold_ns, tilt_rate_gate, cam_n_est, burst_decay,
+         Rs, bs, Ps, bas):
     """``Rs`` (n, 3, 3), ``bs`` (n, 3), ``Ps`` (n, 6, 6), ``bas`` (n, 3): the outputs, allocated by the
     caller (run_filter) and every row written here. Ps holds the (attitude, gyro bias) block of the
     covariance (the accelerometer bias is a nuisance state) once per epoch: it changes only where
@@ -738,6 +750,8 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
     pend_w = np.zeros(3)
     pend_zr_var = 0.0
     R_pend = np.eye(3)
+    burst = 0.0  # gravity windows in motion within the correlation time (decaying count)
+    pend_sigma = accel_sigma  # the pending gravity window's noise
     S = np.zeros((8, 3, 3))
     H = np.zeros((3, 9))
     adapt_acc = np.array([1.0, 0.0, 0.0, 1.0])  # EMA of NIS/dof, sum of scales, count (_adapt_noise)
@@ -868,7 +882,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
                 j += 1
                 last_cam = _apply_waiting(
                     R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend, pend_cam, cam_f, cam_C,
-                    R_pend_cam, accel_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate, adapt_cap,
+                    R_pend_cam, pend_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate, adapt_cap,
                     cam_floor2, cam_gate, cam_n_est, counts, updates, k + 1, t_evt, last_cam, GM3, GV3, GC9, GK9)
                 pend_acc = pend_zr = pend_cam = False
             else:
@@ -943,6 +957,13 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
                 pend_f[:] = facc  # the mean specific force: its bias is removed when it is applied
                 R_pend[:, :] = R
                 pend_acc = True
+                pend_sigma = accel_sigma
+                if still_n < acc_n:
+                    # In motion: its variance times the windows of the burst (at rest the specific
+                    # force is gravity itself, each window's noise its own).
+                    burst += 1.0
+                    pend_sigma = accel_sigma * np.sqrt(burst)
+            burst *= burst_decay
             acc_sum[:] = 0.0
             gyr_sum[:] = 0.0
             still_n = 0
@@ -965,7 +986,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
         if not pre_on and (pend_acc or pend_zr or pend_cam):
             last_cam = _apply_waiting(
                 R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend, pend_cam, cam_f, cam_C, R_pend_cam,
-                accel_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate, adapt_cap, cam_floor2,
+                pend_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate, adapt_cap, cam_floor2,
                 cam_gate, cam_n_est, counts, updates, k + 1, tb, last_cam, GM3, GV3, GC9, GK9)
             pend_acc = pend_zr = pend_cam = False
         for r in range(3):
@@ -1069,6 +1090,7 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         np.ascontiguousarray(cam[2], dtype=np.float64), float(config.camera_tilt_floor_rad**2),
         float(config.camera_tilt_gate), int(config.camera_supersedes_gravity_s * 1e9),
         bool(config.gate_tilt_rate_only), 6 if config.camera_tilt_considers_accel_bias else 9,
+        float(np.exp(-config.accel_window_s / config.accel_burst_s)) if config.accel_burst_s > 0 else 0.0,
         # numpy's np.empty, not numba's: numpy asks for transparent huge pages on large arrays, and the
         # covariance stack's first touch cost 5000 page faults (~12 ms, a tenth of the filter's time
         # on 30 min) in numba's allocation. np.empty, not zeros: every row used is written.

@@ -421,6 +421,14 @@ def combine_estimates(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.
     return P @ (Ia @ a[0] + Ib @ b[0]), 0.5 * (P + P.T)
 
 
+def disagreement_scale(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> float:
+    """max(1, chi^2 / dof) of the difference of two estimates (mean, covariance) of one vector: the
+    factor by which the suspect one's covariance is widened when they disagree by more than their
+    covariances allow (the Birge ratio, applied to the estimate whose model leaves an error out)."""
+    d = a[0] - b[0]
+    return max(1.0, float(d @ np.linalg.solve(a[1] + b[1], d)) / d.size)
+
+
 def _entry(res) -> tuple:
     P = res.covariances(slice(0, 3))
     sig = np.sqrt(np.maximum(np.stack([P[:, 0, 0], P[:, 1, 1], P[:, 2, 2]], axis=1), 0.0))
@@ -464,9 +472,13 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
         # Offline, the forward filter starts from the accelerometer bias the flight's first turns found
         # and the camera's vertical at its ends gives (re-levelled with it): its prior twice their
         # covariance, as those data are used again.
-        found = accel_bias_from_flight(t_ns, gyro_f, accel, su, cfg, flow)
+        # The first pass counts every gravity window as its own look even where the filter is told
+        # of burst correlation (FilterConfig.accel_burst_s): with it the first 60-240 s never know the
+        # bias well enough to be used, and where sustained accelerations did mislead the pass, the
+        # camera's estimate below says so.
+        found = accel_bias_from_flight(t_ns, gyro_f, accel, su, dataclasses.replace(cfg, accel_burst_s=0.0), flow)
         from_camera = accel_bias_from_camera(t_ns, gyro_f, accel, su, cfg, flow)
-        R0_f, ba0, P_ba0 = init.R0, None, None
+        R0_f, ba0, P_ba0, widened = init.R0, None, None, None
         if found is not None or from_camera is not None:
             if found is None:
                 ba0, P_ba = from_camera
@@ -474,8 +486,11 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                 ba0, P_ba = found[0], found[1]
             else:
                 # The gravity updates' estimate and the camera's vertical's, whose errors come from
-                # different things (accelerations; the flow's gaps near the ground).
-                ba0, P_ba = combine_estimates((found[0], found[1]), from_camera)
+                # different things (accelerations; the flow's gaps near the ground). Gravity's is
+                # widened where the two disagree: rotor drag in gusts passes every gate and put
+                # 2-3 sigma into it on drag_wind flights (0.06-0.14 m/s^2), never the camera's.
+                widened = disagreement_scale((found[0], found[1]), from_camera)
+                ba0, P_ba = combine_estimates((found[0], widened * found[1]), from_camera)
             P_ba0 = 2.0 * P_ba
             R0_f = initialise(t_ns, gyro, accel, truth_q0, su.segs, accel_bias=ba0).R0
         res = run_filter(t_ns, gyro_f, accel, R0_f, init.bias, P0, noise, cfg, flow, still, accel_bias0=ba0,
@@ -497,6 +512,7 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                 "start": [round(float(v), 4) for v in res.accel_bias[0]],
                 "start_from_first_s": None if found is None else round(found[2], 1),
                 "start_from_camera_vertical": from_camera is not None,
+                "first_pass_widened_by": None if widened is None else round(widened, 2),
                 "end": [round(float(v), 4) for v in res.accel_bias[-1]], "frame": "body (FLU)"}
         if gs is not None:
             info["fused"]["gyro_scale_from_flow"] = {

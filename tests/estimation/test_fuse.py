@@ -161,10 +161,7 @@ def test_the_cameras_vertical_holds_the_tilt_where_the_accelerometer_misleads():
     still = t < plan.static_start_s
 
     def tilt_rmse(out):
-        up_est = np.einsum("nji,j->ni", out.R, [0.0, 0.0, 1.0])
-        up_ref = np.einsum("nji,j->ni", R_true, [0.0, 0.0, 1.0])
-        err = np.degrees(np.arccos(np.clip(np.sum(up_est * up_ref, axis=1), -1.0, 1.0)))
-        return float(np.sqrt(np.mean(err[t > plan.static_start_s] ** 2)))
+        return _tilt_rmse(out.R, R_true, t > plan.static_start_s)
 
     with_cam = run_filter(t_ns, gyro, accel, R_true[0], np.zeros(3), P0, noise, FilterConfig(), flow, still)
     without = run_filter(t_ns, gyro, accel, R_true[0], np.zeros(3), P0, noise,
@@ -178,6 +175,14 @@ def test_the_cameras_vertical_holds_the_tilt_where_the_accelerometer_misleads():
     assert tilt_rmse(without) > 0.6  # gravity takes the accelerations for tilt (measured 0.83 deg)
     assert tilt_rmse(with_cam) < 0.5 * tilt_rmse(without)
     assert with_cam.accel_used < without.accel_used  # in motion the camera's vertical supersedes gravity's
+
+
+def _tilt_rmse(R_est, R_true, mask) -> float:
+    """RMS angle [deg] between the estimated and the true world up in the body frame over ``mask``."""
+    up_est = np.einsum("nji,j->ni", R_est, [0.0, 0.0, 1.0])
+    up_ref = np.einsum("nji,j->ni", R_true, [0.0, 0.0, 1.0])
+    err = np.degrees(np.arccos(np.clip(np.sum(up_est * up_ref, axis=1), -1.0, 1.0)))
+    return float(np.sqrt(np.mean(err[mask] ** 2)))
 
 
 def _flight_imu(traj, plan, rng, accel_bias=np.zeros(3)):
@@ -338,3 +343,40 @@ def test_the_cameras_vertical_finds_the_accelerometer_bias_where_accelerations_m
     assert np.all(np.abs(b_w - bias) < 3.0 * np.sqrt(np.diag(P_w)))
     # Without the camera's vertical there is nothing to anchor the tilt: no estimate.
     assert accel_bias_from_camera(t_ns, gyro, accel, su, FilterConfig(), flow) is None
+
+
+def test_a_burst_of_gravity_windows_counts_once_per_correlation_time():
+    """The figure-eight's horizontal accelerations last seconds and pass every gate: counted as
+    independent looks they pull the tilt with the weight of all of them; with the burst correlation
+    (FilterConfig.accel_burst_s) each window's variance is multiplied by the windows within it."""
+    from pipeline.sim.trajectory import SurveyPlan, figure_eight_flight
+
+    plan = SurveyPlan(duration_s=150.0, altitude_m=25.0, static_start_s=15.0)
+    rng = np.random.default_rng(0)
+    t, t_ns, R_true, gyro, accel = _flight_imu(figure_eight_flight(plan, np.random.default_rng(4)), plan, rng)
+    noise = GyroNoise(2e-4, 1e-5)
+    P0 = np.diag([np.radians(0.5) ** 2] * 3 + [np.radians(0.05) ** 2] * 3)
+    still = t < plan.static_start_s
+    def tilt_rmse(out):
+        return _tilt_rmse(out.R, R_true, t > plan.static_start_s)
+
+    plain = run_filter(t_ns, gyro, accel, R_true[0], np.zeros(3), P0, noise, FilterConfig(use_flow=False), None, still)
+    burst = run_filter(t_ns, gyro, accel, R_true[0], np.zeros(3), P0, noise,
+                       FilterConfig(use_flow=False, accel_burst_s=1.0), None, still)
+    # The same windows pass the gates (the burst changes their weight, not the gating).
+    print(tilt_rmse(plain), tilt_rmse(burst), plain.accel_used, burst.accel_used)
+    assert abs(burst.accel_used - plain.accel_used) < 0.1 * plain.accel_used
+    assert tilt_rmse(burst) < 0.5 * tilt_rmse(plain)  # measured 0.17 against 0.83 deg
+    # At rest nothing changes: the still start's attitude is the same to the bit.
+    k = int(np.searchsorted(t, plan.static_start_s - 1.0))
+    assert np.array_equal(plain.R[:k], burst.R[:k])
+
+
+def test_the_suspect_estimate_is_widened_by_its_disagreement():
+    from pipeline.estimation.fuse import disagreement_scale
+
+    P = np.eye(3) * 0.04**2
+    # One sigma apart along one axis of three (chi^2 = 0.5 with both covariances): no widening.
+    assert disagreement_scale((np.array([0.04, 0.0, 0.0]), P), (np.zeros(3), P)) == 1.0
+    # 0.12 apart on one axis: chi^2 = 0.12^2 / (2 * 0.04^2) = 4.5, over 3 dof = 1.5.
+    assert disagreement_scale((np.array([0.12, 0.0, 0.0]), P), (np.zeros(3), P)) == pytest.approx(1.5)
