@@ -75,6 +75,39 @@ def column_values(table: pa.Table, name: str) -> np.ndarray:
     return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
 
+_ARROW_TYPES = {np.dtype(v): k for k, v in _NUMPY_TYPES.items()}
+
+
+def arrow_array(values) -> pa.Array:
+    """A numeric or boolean numpy array, or a sequence of str, as an Arrow array, from buffers.
+
+    Why not ``pa.array``: its first call imports pandas (0.2-0.3 s of every ``flightfuse flow``
+    process, as ``to_numpy`` does: see column_values). A numeric array's data is its buffer; booleans
+    are bit-packed (little-endian bit order, Arrow's); strings are their UTF-8 bytes and offsets. An
+    Arrow array passes through, anything else (objects, None among the strings) goes to ``pa.array``."""
+    if isinstance(values, pa.Array):
+        return values
+    if isinstance(values, np.ndarray) and values.ndim == 1:
+        if values.dtype == np.bool_:
+            bits = np.packbits(values, bitorder="little")
+            return pa.Array.from_buffers(pa.bool_(), values.size, [None, pa.py_buffer(bits)])
+        arrow_type = _ARROW_TYPES.get(values.dtype) if values.dtype.isnative else None
+        if arrow_type is not None:
+            return pa.Array.from_buffers(arrow_type, values.size, [None, pa.py_buffer(np.ascontiguousarray(values))])
+    items = values.tolist() if isinstance(values, np.ndarray) else list(values)
+    if all(isinstance(v, str) for v in items):
+        encoded = [v.encode("utf-8") for v in items]
+        offsets = np.zeros(len(encoded) + 1, np.int32)
+        np.cumsum([len(b) for b in encoded], out=offsets[1:])
+        return pa.Array.from_buffers(pa.string(), len(encoded), [None, pa.py_buffer(offsets), pa.py_buffer(b"".join(encoded))])
+    return pa.array(values)
+
+
+def arrow_table(columns: Mapping[str, Any]) -> pa.Table:
+    """``pa.table(columns)`` with every column through :func:`arrow_array` (no pandas import)."""
+    return pa.Table.from_arrays([arrow_array(v) for v in columns.values()], names=list(columns))
+
+
 def with_units(schema: pa.Schema, units: Mapping[str, str], frames: Mapping[str, str] | None = None) -> pa.Schema:
     """Return ``schema`` with a ``unit`` (and optional ``frame``) entry in each named field's metadata."""
     fields = []

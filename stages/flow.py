@@ -9,7 +9,6 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 import pyarrow.parquet as pq
 import yaml
 
@@ -17,7 +16,7 @@ from pipeline.calib.static_segments import static_segments
 from pipeline.errors import FlightfuseError
 from pipeline.executor import usable_cpus
 from pipeline.report.flow_plot import plot_flow_quality
-from pipeline.tables import atomic_path, column_values, write_table
+from pipeline.tables import arrow_table, atomic_path, column_values, write_table
 from pipeline.vision.decode import to_gray
 from pipeline.vision.flow import CameraModel, FlowConfig, finish_flow, measure_first_pass, measure_pairs
 from pipeline.vision.gyro_prior import GyroAttitude, TiltPrior, initial_tilt, static_bias
@@ -36,13 +35,13 @@ def keyframe_columns(kf: dict) -> dict:
     for i, a_ in enumerate("xyz"):
         for j, b_ in enumerate("xyz"):
             cols[f"cov_{a_}{b_}"] = kf["cov"][:, i, j]
-    cols |= {"ok": kf["ok"], "reason": pa.array(kf["reason"], pa.string()),
+    cols |= {"ok": kf["ok"], "reason": kf["reason"],
              "gyro_disagreement_deg": kf["gyro_disagreement_deg"],
              "up_x": kf["up"][:, 0], "up_y": kf["up"][:, 1], "up_z": kf["up"][:, 2]}
     for i, a_ in enumerate("xyz"):
         for j, b_ in enumerate("xyz"):
             cols[f"up_cov_{a_}{b_}"] = kf["up_cov"][:, i, j]
-    return cols | {"up_ok": kf["up_ok"], "up_reason": pa.array(kf["up_reason"], pa.string()),
+    return cols | {"up_ok": kf["up_ok"], "up_reason": kf["up_reason"],
                    "parallax": kf["parallax"], "common": kf["common"], "inliers": kf["inliers"],
                    "residual_px": kf["residual_px"]}
 
@@ -171,7 +170,7 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
         for j, b_ in enumerate("xyz"):
             cols[f"cov_{a_}{b_}"] = res.cov[:, i, j]
     cols |= {"tracks": res.tracks, "inliers": res.inliers, "residual_px": res.residual_px,
-             "method": pa.array(res.method), "ok": res.ok, "reason": pa.array(res.reason),
+             "method": res.method, "ok": res.ok, "reason": res.reason,
              "gyro_disagreement_deg": res.gyro_disagreement_deg, "flattened": res.flattened}
 
     summary = {
@@ -185,10 +184,10 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
         "vignetting_log_coeffs": res.vignetting,  # the flight's (stage: one first pass): log V = a x^2 + b y^2 + c r^4 (pipeline.vision.vignetting)
         "frame": "body FLU; rotation vector of R_b0b1 (body at t1 relative to body at t0); times on the IMU clock",
     }
-    write_table(pa.table(keyframe_columns(res.keyframes)), out / "keyframes.parquet", KEYFRAME_UNITS, metadata={
+    write_table(arrow_table(keyframe_columns(res.keyframes)), out / "keyframes.parquet", KEYFRAME_UNITS, metadata={
         "frame": "body FLU; rotation vector of R_b0b1 from keyframe (t0) to frame (t1), chained; up_*: world up "
                  "in the body frame at t1 from the ground plane's normal; times on the IMU clock"})
-    write_table(pa.table(cols), out / "flow.parquet", FLOW_UNITS, metadata=summary)
+    write_table(arrow_table(cols), out / "flow.parquet", FLOW_UNITS, metadata=summary)
     with atomic_path(out / "flow_quality.png", suffix=".png") as tmp:
         table = pq.ParquetFile(out / "flow.parquet").read()
         plot_flow_quality({c: column_values(table, c) for c in table.column_names if c not in ("method", "reason")}, tmp)
