@@ -174,11 +174,13 @@ class FilterConfig:
     # spans, and taken for independent looks it moves the tilt and the accelerometer bias with the
     # weight of all of them. With accel_burst_s > 0, in motion each window's noise variance is
     # multiplied by the windows that passed the gates within about this correlation time [s] (a
-    # count decaying with it): a burst then weighs about one look per correlation time. Off: at 1 s
-    # it helped rotor drag in gusts (bench_fuse_dynamics, three unseen seeds: drag_wind's fused /
-    # imu_only 0.24/0.31/0.37 -> 0.20/0.24/0.26) and cost every flight whose accelerations are not
-    # sustained (the warm-up flights 1.23 -> 1.45 deg summed over five seeds; at 10 fps coupled 0.281 ->
-    # 0.293 deg, its smoother no longer below it; at 0.3-0.5 s the same trade).
+    # count decaying with it): a burst then weighs about one look per correlation time. Off by
+    # default: at 1 s on every flight it helped rotor drag in gusts (bench_fuse_dynamics, seeds 4-6:
+    # drag_wind's fused / imu_only 0.24/0.31/0.37 -> 0.20/0.24/0.26) and cost every flight whose
+    # accelerations are not sustained (the warm-up flights 1.23 -> 1.45 deg summed over five seeds; at
+    # 10 fps coupled 0.281 -> 0.293 deg, its smoother no longer below it; 0.3-0.5 s the same trade).
+    # estimate_all turns it on where gravity's bias disagrees with the camera's
+    # (fuse.BURST_S_PER_WIDENING).
     accel_burst_s: float = 0.0
 
 

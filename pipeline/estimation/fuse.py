@@ -332,6 +332,13 @@ def accel_bias_from_flight(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray
 
 CAMERA_BIAS_MIN_UPDATES = 20  # camera tilt updates a camera-only pass needs for its vertical to count
 CAMERA_BIAS_WINDOW_S = 60.0  # of ground normals each end's camera-only passes reach into the flight [s]
+# Correlation time given to the gravity windows per unit of the gravity pass's widening (its
+# disagreement with the camera beyond their covariances, disagreement_scale - 1) [s]. Measured on the
+# dynamics flights (seeds 1-6): the widening is 1.0 on every coupled and independent flight, the demo,
+# the lawn and the kinds, 1.2-1.85 on drag_wind 1, 4 and 6; there fused / imu_only 0.26 / 0.24 /
+# 0.37 -> 0.23 / 0.20 / 0.26. 1 s whatever the widening cost a warm-up flight widened by 1.07
+# 0.25 -> 0.35 deg; this much costs it 0.27. (Burst correlation on every flight: see FilterConfig.)
+BURST_S_PER_WIDENING = 2.0
 ACCEL_BIAS_VERTICAL_SD = 0.02  # [m/s^2] the bias along the vertical from |f| - g at rest (local g unknown)
 
 
@@ -493,6 +500,11 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                 ba0, P_ba = combine_estimates((found[0], widened * found[1]), from_camera)
             P_ba0 = 2.0 * P_ba
             R0_f = initialise(t_ns, gyro, accel, truth_q0, su.segs, accel_bias=ba0).R0
+        if widened is not None and widened > 1.0:
+            # Gravity's pass disagreed with the camera: its windows carried accelerations that last.
+            # Both passes then count a burst of windows once per correlation time, the longer the
+            # more they disagreed (FilterConfig.accel_burst_s; where they agree, nothing changes).
+            cfg = dataclasses.replace(cfg, accel_burst_s=BURST_S_PER_WIDENING * (widened - 1.0))
         res = run_filter(t_ns, gyro_f, accel, R0_f, init.bias, P0, noise, cfg, flow, still, accel_bias0=ba0,
                          accel_bias_cov0=P_ba0)
         out["fused"] = _entry(res)
@@ -513,6 +525,7 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                 "start_from_first_s": None if found is None else round(found[2], 1),
                 "start_from_camera_vertical": from_camera is not None,
                 "first_pass_widened_by": None if widened is None else round(widened, 2),
+                "gravity_burst_s": round(cfg.accel_burst_s, 3),
                 "end": [round(float(v), 4) for v in res.accel_bias[-1]], "frame": "body (FLU)"}
         if gs is not None:
             info["fused"]["gyro_scale_from_flow"] = {

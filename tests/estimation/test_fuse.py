@@ -75,6 +75,12 @@ def test_outputs_carry_every_estimator_with_units(fused):
     doc = json.loads((flight / "metrics.json").read_text())
     assert doc["noise_source"].startswith("flightfuse imu_noise.yaml")
     assert doc["initialisation"]["heading"] == "first ground-truth sample"
+    # The gravity windows are counted as bursts only as far as gravity's bias disagreed with the camera's.
+    ba = doc["filters"]["fused"]["accel_bias_m_s2"]
+    if ba["first_pass_widened_by"] is None:
+        assert ba["gravity_burst_s"] == 0.0
+    else:
+        assert ba["gravity_burst_s"] == pytest.approx(2.0 * (ba["first_pass_widened_by"] - 1.0), abs=0.02)
 
 
 def test_a_still_imu_stays_put_and_its_filter_is_consistent():
