@@ -44,7 +44,6 @@ from pipeline.constants import GRAVITY
 CHI2_3_999 = 16.266  # 99.9 % quantile of chi-square with 3 dof
 CHI2_2_999 = 13.816  # with 2 dof (the gravity direction: a unit vector)
 CHANGE_WINDOWS = 5  # gravity windows in the steadiness test's reference (0.5 s at 0.1-s windows)
-
 HUBER_K = 2.0  # Huber's threshold on the normalised gravity innovation [sigma]
 
 
