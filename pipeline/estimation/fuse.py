@@ -405,7 +405,7 @@ def accel_bias_from_camera(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray
             # The still end: backward from it over the last minute of normals, then forward to it.
             fl_e = _flow_within(flow, t_ns[k_e], t_ns[-1])
             f_end = accel[last.start:last.stop].mean(axis=0)
-            R_end = shortest_arc(np.array([0.0, 0.0, 1.0]), f_end / np.linalg.norm(f_end))
+            R_end = shortest_arc(up, f_end / np.linalg.norm(f_end))
             P_end = np.zeros((6, 6))
             P_end[0:3, 0:3] = np.diag([np.radians(2.0) ** 2] * 2 + [np.radians(1.0) ** 2])  # level: body ~ world
             P_end[3:6, 3:6] = np.eye(3) * max(su.noise.bias_instability, 1e-4) ** 2
@@ -479,11 +479,7 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
         # Offline, the forward filter starts from the accelerometer bias the flight's first turns found
         # and the camera's vertical at its ends gives (re-levelled with it): its prior twice their
         # covariance, as those data are used again.
-        # The first pass counts every gravity window as its own look even where the filter is told
-        # of burst correlation (FilterConfig.accel_burst_s): with it the first 60-240 s never know the
-        # bias well enough to be used, and where sustained accelerations did mislead the pass, the
-        # camera's estimate below says so.
-        found = accel_bias_from_flight(t_ns, gyro_f, accel, su, dataclasses.replace(cfg, accel_burst_s=0.0), flow)
+        found = accel_bias_from_flight(t_ns, gyro_f, accel, su, cfg, flow)
         from_camera = accel_bias_from_camera(t_ns, gyro_f, accel, su, cfg, flow)
         R0_f, ba0, P_ba0, widened = init.R0, None, None, None
         if found is not None or from_camera is not None:
@@ -504,6 +500,9 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
             # Gravity's pass disagreed with the camera: its windows carried accelerations that last.
             # Both passes then count a burst of windows once per correlation time, the longer the
             # more they disagreed (FilterConfig.accel_burst_s; where they agree, nothing changes).
+            # The first pass above counted every window as its own look: with the burst correlation
+            # its 60-240 s never know the bias well enough to be used, and where it was misled the
+            # camera's estimate says so.
             cfg = dataclasses.replace(cfg, accel_burst_s=BURST_S_PER_WIDENING * (widened - 1.0))
         res = run_filter(t_ns, gyro_f, accel, R0_f, init.bias, P0, noise, cfg, flow, still, accel_bias0=ba0,
                          accel_bias_cov0=P_ba0)

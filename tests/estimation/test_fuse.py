@@ -152,12 +152,9 @@ def test_cli_fuse_takes_the_flow_from_its_own_folder_and_writes_where_asked(fuse
 def test_the_cameras_vertical_holds_the_tilt_where_the_accelerometer_misleads():
     """A figure-eight whose roll and pitch have nothing to do with its accelerations: gravity updates
     carry the horizontal acceleration, the ground's normal does not."""
-    from pipeline.sim.trajectory import SurveyPlan, figure_eight_flight
     from pipeline.so3 import quat_from_matrix, quat_to_matrix
 
-    plan = SurveyPlan(duration_s=150.0, altitude_m=25.0, static_start_s=15.0)
-    rng = np.random.default_rng(0)
-    t, t_ns, R_true, gyro, accel = _flight_imu(figure_eight_flight(plan, np.random.default_rng(4)), plan, rng)
+    plan, rng, t, t_ns, R_true, gyro, accel = _figure_eight_imu()
     # The camera's vertical at 5 Hz in flight, 0.2 deg noise, with its covariance.
     k = np.nonzero((t > plan.static_start_s + 20.0) & (np.arange(t.size) % 40 == 0))[0]
     flow = {"t0_ns": np.zeros(0, np.int64), "t1_ns": np.zeros(0, np.int64), "rotvec": np.zeros((0, 3)),
@@ -191,12 +188,12 @@ def _tilt_rmse(R_est, R_true, mask) -> float:
     return float(np.sqrt(np.mean(err[mask] ** 2)))
 
 
-def _flight_imu(traj, plan, rng, accel_bias=np.zeros(3)):
+def _flight_imu(traj, plan, rng, accel_bias=np.zeros(3), scale_gyro=np.zeros(3)):
     """A trajectory's IMU at 200 Hz (white gyro and accelerometer noise, an optional accelerometer
-    bias): t [s], t_ns, the true attitudes, gyro, accel."""
+    bias and gyro scale error): t [s], t_ns, the true attitudes, gyro, accel."""
     t = np.arange(0.0, plan.duration_s, 1.0 / 200.0)
     R_true = traj.rotation(t)
-    gyro = traj.angular_velocity(t) + rng.normal(0, 2e-4 * np.sqrt(200.0), (t.size, 3))
+    gyro = (1.0 + scale_gyro) * traj.angular_velocity(t) + rng.normal(0, 2e-4 * np.sqrt(200.0), (t.size, 3))
     accel = traj.specific_force(t, R_true) + accel_bias + rng.normal(0, 0.02, (t.size, 3))
     return t, np.round(t * 1e9).astype(np.int64), R_true, gyro, accel
 
@@ -216,13 +213,20 @@ def _survey_imu(bias_accel, scale_gyro=np.zeros(3), seed=0):
     from pipeline.sim.trajectory import SurveyPlan, survey_flight
 
     plan = SurveyPlan(duration_s=150.0, altitude_m=25.0, static_start_s=15.0)
-    traj = survey_flight(plan)
-    rng = np.random.default_rng(seed)
-    t = np.arange(0.0, plan.duration_s, 1.0 / 200.0)
-    R_true = traj.rotation(t)
-    gyro = (1.0 + scale_gyro) * traj.angular_velocity(t) + rng.normal(0, 2e-4 * np.sqrt(200.0), (t.size, 3))
-    accel = traj.specific_force(t, R_true) + bias_accel + rng.normal(0, 0.02, (t.size, 3))
-    return np.round(t * 1e9).astype(np.int64), gyro, accel, R_true
+    _, t_ns, R_true, gyro, accel = _flight_imu(survey_flight(plan), plan, np.random.default_rng(seed), bias_accel,
+                                               scale_gyro)
+    return t_ns, gyro, accel, R_true
+
+
+def _figure_eight_imu():
+    """The figure-eight whose roll and pitch have nothing to do with its accelerations (150 s, 15 s
+    still start), its IMU by _flight_imu: plan, the generator its noise came from (later draws
+    continue it), t, t_ns, the true attitudes, gyro, accel."""
+    from pipeline.sim.trajectory import SurveyPlan, figure_eight_flight
+
+    plan = SurveyPlan(duration_s=150.0, altitude_m=25.0, static_start_s=15.0)
+    rng = np.random.default_rng(0)
+    return (plan, rng) + _flight_imu(figure_eight_flight(plan, np.random.default_rng(4)), plan, rng)
 
 
 def test_the_first_turns_find_the_accelerometer_bias_that_the_still_start_takes_for_tilt():
@@ -355,14 +359,11 @@ def test_a_burst_of_gravity_windows_counts_once_per_correlation_time():
     """The figure-eight's horizontal accelerations last seconds and pass every gate: counted as
     independent looks they pull the tilt with the weight of all of them; with the burst correlation
     (FilterConfig.accel_burst_s) each window's variance is multiplied by the windows within it."""
-    from pipeline.sim.trajectory import SurveyPlan, figure_eight_flight
-
-    plan = SurveyPlan(duration_s=150.0, altitude_m=25.0, static_start_s=15.0)
-    rng = np.random.default_rng(0)
-    t, t_ns, R_true, gyro, accel = _flight_imu(figure_eight_flight(plan, np.random.default_rng(4)), plan, rng)
+    plan, _, t, t_ns, R_true, gyro, accel = _figure_eight_imu()
     noise = GyroNoise(2e-4, 1e-5)
     P0 = np.diag([np.radians(0.5) ** 2] * 3 + [np.radians(0.05) ** 2] * 3)
     still = t < plan.static_start_s
+
     def tilt_rmse(out):
         return _tilt_rmse(out.R, R_true, t > plan.static_start_s)
 
