@@ -178,7 +178,7 @@ class FilterSetup:
 def filter_setup(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, noise: GyroNoise,
                  truth_q0: np.ndarray | None, segs: list | None = None) -> FilterSetup:
     """Motionless segments (found here unless given), still-start initialisation, warm-up check (its
-    note in init.notes) and the initial covariance (heading 1 deg from truth, else unknown)."""
+    note in init.notes) and the initial covariance (heading 1 deg, from the truth or zero)."""
     segs = static_segments(t_ns, gyro, accel, min_duration_s=2.0) if segs is None else segs
     init = initialise(t_ns, gyro, accel, truth_q0, segs)
     psd, note = warmup_bias_psd(init, noise)
@@ -196,7 +196,12 @@ def filter_setup(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, noise: G
     still_start = init.static_s > 0
     tilt_sd = np.radians(1.0 if still_start else NO_STILL_TILT_DEG)
     bias_sd = max(noise.bias_instability, 1e-4) if still_start else max(noise.bias_instability, NO_STILL_BIAS_RAD_S)
-    yaw_sd = np.radians(1.0 if truth_q0 is not None else 180.0)
+    # Without a magnetometer the heading is a gauge: it starts where it is said to start (the truth's,
+    # or zero) with 1 deg, whether or not there is a truth. A 180-deg prior made the run without a
+    # truth another filter: the linearised yaw-tilt cross terms moved a drag-and-wind flight's first
+    # pass accelerometer bias by 70 mm/s^2, and fused tilt summed over 27 simulated flights was
+    # 4.92 deg against 4.74 with the truth's heading (1 deg).
+    yaw_sd = np.radians(1.0)
     return FilterSetup(segs, still, init, noise, initial_covariance(init.R0, tilt_sd, yaw_sd, bias_sd),
                        tilt_sd, bias_sd)
 
@@ -340,6 +345,51 @@ CAMERA_BIAS_WINDOW_S = 60.0  # of ground normals each end's camera-only passes r
 # 0.25 -> 0.35 deg; this much costs it 0.27. (Burst correlation on every flight: see FilterConfig.)
 BURST_S_PER_WIDENING = 2.0
 ACCEL_BIAS_VERTICAL_SD = 0.02  # [m/s^2] the bias along the vertical from |f| - g at rest (local g unknown)
+
+
+# The gravity windows' residual correlation (gravity_residual_correlation) at this lag [s], at or
+# below which the windows count as independent looks, and the burst correlation time given per unit
+# above it [s] (FilterConfig.accel_burst_s). Measured on the fused forward pass of 27 simulated flights:
+# -0.09 to 0.10 on every coupled, independent and warm-up flight, 0.31-0.55 on the eight drag_wind
+# ones (rotor drag in gusts). There fused / imu_only went 0.306 / 0.180 / 0.190 / 0.154 -> 0.242 /
+# 0.158 / 0.170 / 0.103 (seeds 5, 2, 3, 8), the others within 0.003 (their burst is longer already, from
+# the widening, or the same); 5 s per unit gave the same, 3 s is where the gain levels off.
+GRAVITY_CORRELATION_LAG_S = 0.5
+GRAVITY_WHITE_RHO = 0.2
+BURST_S_PER_RHO = 3.0
+
+
+def gravity_residual_correlation(t_ns: np.ndarray, accel: np.ndarray, res, still: np.ndarray,
+                                 lag_s: float = GRAVITY_CORRELATION_LAG_S, window_s: float = 0.1) -> float | None:
+    """The lag-``lag_s`` autocorrelation of what a filter pass's gravity updates in motion leave
+    unexplained: r_k = (R_k mean(f - b_a))_xy / g over each update's window of ``window_s``, on a grid
+    of ``window_s``, mean removed, rho(L) = sum r_k . r_(k+L) / n_pairs / (sum |r_k|^2 / n) over the
+    pairs both present (the sample autocorrelation of an irregularly observed series, Box & Jenkins,
+    Time Series Analysis, sec. 2.1.4). About 0 where the windows are independent looks (vibration, brief
+    accelerations), large where accelerations last seconds. None with fewer than 50 updates or 20 pairs."""
+    if res.updates is None:
+        return None
+    used = ((res.updates & 1) > 0) & ~still
+    idx = np.flatnonzero(used)
+    if idx.size < 50:
+        return None
+    fb = accel if res.accel_bias is None else accel - res.accel_bias
+    k = max(int(round(window_s * 1e9 / float(np.median(np.diff(t_ns))))), 1)
+    c = np.cumsum(np.vstack([np.zeros((1, 3)), fb]), axis=0)
+    lo = np.maximum(idx - k + 1, 0)
+    f_mean = (c[idx + 1] - c[lo]) / (idx + 1 - lo)[:, None]
+    w = np.einsum("nij,nj->ni", res.R[idx], f_mean)[:, :2] / GRAVITY
+    cell = ((t_ns[idx] - t_ns[0]) // int(window_s * 1e9)).astype(np.int64)
+    grid = np.full((int(cell.max()) + 1, 2), np.nan)
+    grid[cell] = w
+    m = ~np.isnan(grid[:, 0])
+    grid -= np.nanmean(grid, axis=0)
+    z = np.where(m[:, None], grid, 0.0)
+    L = int(round(lag_s / window_s))
+    pair = m[:-L] & m[L:]
+    if pair.sum() < 20:
+        return None
+    return float((z[:-L] * z[L:]).sum() / pair.sum() / ((z**2).sum() / m.sum()))
 
 
 def _flow_within(flow: dict, t_lo: int, t_hi: int) -> dict:
@@ -506,6 +556,16 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
             cfg = dataclasses.replace(cfg, accel_burst_s=BURST_S_PER_WIDENING * (widened - 1.0))
         res = run_filter(t_ns, gyro_f, accel, R0_f, init.bias, P0, noise, cfg, flow, still, accel_bias0=ba0,
                          accel_bias_cov0=P_ba0)
+        rho = gravity_residual_correlation(t_ns, accel, res, still, GRAVITY_CORRELATION_LAG_S)
+        burst_from = "widening" if cfg.accel_burst_s > 0 else None
+        if rho is not None and BURST_S_PER_RHO * (rho - GRAVITY_WHITE_RHO) > cfg.accel_burst_s:
+            # What gravity leaves unexplained lasts: accelerations that pass every gate for seconds
+            # (rotor drag in gusts). Run again, the windows of a burst counting as one look per
+            # correlation time (FilterConfig.accel_burst_s), the backward pass as well.
+            cfg = dataclasses.replace(cfg, accel_burst_s=BURST_S_PER_RHO * (rho - GRAVITY_WHITE_RHO))
+            burst_from = "correlation"
+            res = run_filter(t_ns, gyro_f, accel, R0_f, init.bias, P0, noise, cfg, flow, still, accel_bias0=ba0,
+                             accel_bias_cov0=P_ba0)
         out["fused"] = _entry(res)
         info["fused_updates"] = res.updates  # per sample, bit flags (FilterOutput.updates); not JSON
         info["fused"] = {"flow_used": res.flow_used, "flow_rejected": res.flow_rejected, "accel_used": res.accel_used,
@@ -524,7 +584,8 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                 "start_from_first_s": None if found is None else round(found[2], 1),
                 "start_from_camera_vertical": from_camera is not None,
                 "first_pass_widened_by": None if widened is None else round(widened, 2),
-                "gravity_burst_s": round(cfg.accel_burst_s, 3),
+                "gravity_burst_s": round(cfg.accel_burst_s, 3), "gravity_burst_from": burst_from,
+                "gravity_residual_correlation": None if rho is None else round(rho, 3),
                 "end": [round(float(v), 4) for v in res.accel_bias[-1]], "frame": "body (FLU)"}
         if gs is not None:
             info["fused"]["gyro_scale_from_flow"] = {

@@ -66,6 +66,22 @@ def test_fused_beats_the_gyro_and_the_peers_on_every_dynamics(flown):
     assert flow["ok"] >= 0.9 * flow["pairs"]
 
 
+def test_lasting_accelerations_are_told_by_the_gravity_residuals_correlation(flown):
+    """Rotor drag in gusts leaves what gravity does not explain correlated over seconds; the other
+    dynamics leave it about white, and their gravity windows keep counting as independent looks."""
+    from pipeline.estimation.fuse import GRAVITY_WHITE_RHO
+
+    kind, _, r, _ = flown
+    ab = r["filters"]["fused"]["accel_bias_m_s2"]
+    print(kind, ab["gravity_residual_correlation"], ab["gravity_burst_s"], ab["gravity_burst_from"])
+    if kind == "drag_wind":
+        assert ab["gravity_residual_correlation"] > GRAVITY_WHITE_RHO
+        assert ab["gravity_burst_s"] > 0 and ab["gravity_burst_from"] in ("correlation", "widening")
+    else:
+        assert ab["gravity_residual_correlation"] < GRAVITY_WHITE_RHO
+        assert ab["gravity_burst_s"] == 0 and ab["gravity_burst_from"] is None
+
+
 def test_the_camera_gives_tilt_updates_and_metrics_count_them(flown):
     kind, flow, r, _ = flown
     counts = r["filters"]["fused"]["tilt_updates"]

@@ -387,3 +387,55 @@ def test_the_suspect_estimate_is_widened_by_its_disagreement():
     assert disagreement_scale((np.array([0.04, 0.0, 0.0]), P), (np.zeros(3), P)) == 1.0
     # 0.12 apart on one axis: chi^2 = 0.12^2 / (2 * 0.04^2) = 4.5, over 3 dof = 1.5.
     assert disagreement_scale((np.array([0.12, 0.0, 0.0]), P), (np.zeros(3), P)) == pytest.approx(1.5)
+
+
+def test_the_gravity_residual_correlation_of_a_known_process():
+    """Horizontal accelerations held for each 0.1-s window and following an AR(1) from window to
+    window (coefficient phi): the residual's autocorrelation at 0.5 s (five windows) is phi^5; white
+    windows give about 0."""
+    from types import SimpleNamespace
+
+    from pipeline.constants import GRAVITY
+    from pipeline.estimation.fuse import gravity_residual_correlation
+
+    rate, cells = 200, 3000  # 300 s
+    t_ns = np.arange(rate * cells // 10, dtype=np.int64) * (1_000_000_000 // rate)
+    per = rate // 10
+    updates = np.zeros(t_ns.size, np.int8)
+    updates[per - 1::per] = 1  # a gravity update at each window's last sample
+    rng = np.random.default_rng(3)
+    for phi in (0.0, 0.8, 0.9):
+        x = np.zeros((cells, 2))
+        e = rng.normal(size=(cells, 2))
+        for k in range(1, cells):
+            x[k] = phi * x[k - 1] + np.sqrt(1.0 - phi**2) * e[k]
+        accel = np.zeros((t_ns.size, 3))
+        accel[:, :2] = 0.3 * np.repeat(x, per, axis=0)
+        accel[:, 2] = GRAVITY
+        res = SimpleNamespace(updates=updates, accel_bias=None, R=np.broadcast_to(np.eye(3), (t_ns.size, 3, 3)))
+        rho = gravity_residual_correlation(t_ns, accel, res, np.zeros(t_ns.size, bool))
+        assert rho == pytest.approx(phi**5, abs=0.06), (phi, rho)
+    # Too few updates: no answer.
+    few = SimpleNamespace(updates=np.where(np.arange(t_ns.size) < 40 * per, updates, 0), accel_bias=None, R=res.R)
+    assert gravity_residual_correlation(t_ns, accel, few, np.zeros(t_ns.size, bool)) is None
+
+
+def test_the_heading_prior_is_a_gauge_with_or_without_a_truth():
+    """Without a magnetometer the heading starts where it is said to (the truth's, or zero) with 1 deg
+    either way: the filter run without a truth is the one run with it, turned about the vertical."""
+    from pipeline.estimation.fuse import filter_setup
+    from pipeline.so3 import quat_from_matrix
+
+    plan, _, t, t_ns, R_true, gyro, accel = _figure_eight_imu()
+    noise = GyroNoise(2e-4, 1e-5)
+    with_truth = filter_setup(t_ns, gyro, accel, noise, quat_from_matrix(R_true[0]))
+    without = filter_setup(t_ns, gyro, accel, noise, None)
+    for su in (with_truth, without):
+        P_world = su.init.R0 @ su.P0[0:3, 0:3] @ su.init.R0.T
+        assert np.allclose(np.sqrt(np.diag(P_world)), np.radians(1.0))
+    cfg = FilterConfig(use_flow=False)
+    a = run_filter(t_ns, gyro, accel, with_truth.init.R0, with_truth.init.bias, with_truth.P0, noise, cfg, None,
+                   with_truth.still)
+    b = run_filter(t_ns, gyro, accel, without.init.R0, without.init.bias, without.P0, noise, cfg, None, without.still)
+    # The body's up vector (tilt) is the same from both, to the filter's own arithmetic.
+    assert np.degrees(np.arccos(np.clip((a.R[:, 2, :] * b.R[:, 2, :]).sum(axis=1), -1, 1))).max() < 0.01
