@@ -52,7 +52,6 @@ stages:
       - pipeline/vision
       - pipeline/estimation      # the AHRS gives the ground normal's prior
       - pipeline/so3.py
-      - pipeline/report/flow_plot.py
       - data/flights
     params:
       - logs

@@ -250,7 +250,8 @@ def flow(
     time_offset: Annotated[str, typer.Option(help="auto (estimate from the data), camchain, or seconds.")] = "auto",
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
-    """Optical flow to body-frame rotations between frames: flow.parquet and flow_quality.png."""
+    """Optical flow to body-frame rotations between frames, and the ground's normal over keyframe baselines:
+    flow.parquet and keyframes.parquet (their quality plot: flightfuse report)."""
     from stages.flow import run_flow
 
     offset: str | float = time_offset
@@ -264,7 +265,7 @@ def flow(
     est = s["time_offset_estimate_s"]
     out.print(f"offset   {s['time_offset_s'] * 1e3:.2f} ms applied ({s['time_offset_source']})"
               + (f"; estimate {est * 1e3:.2f} ± {(s['time_offset_estimate_sigma_s'] or 0) * 1e3:.2f} ms" if est is not None else ""))
-    out.print(f"wrote    {flight}/flow.parquet, flow_quality.png")
+    out.print(f"wrote    {flight}/flow.parquet, keyframes.parquet (the quality plot: flightfuse report)")
 
 
 @app.command(epilog="""[b]Examples[/b]

@@ -1,4 +1,5 @@
-"""DVC stage ``flow``: frames.parquet + camera.yaml + imu.parquet -> flow.parquet, flow_quality.png.
+"""DVC stage ``flow``: frames.parquet + camera.yaml + imu.parquet -> flow.parquet, keyframes.parquet
+(their quality plot is the report's: stages.report).
 
 ``run_flow`` is also what ``flightfuse flow`` calls.
 """
@@ -15,8 +16,7 @@ import yaml
 from pipeline.calib.static_segments import static_segments
 from pipeline.errors import FlightfuseError
 from pipeline.executor import usable_cpus
-from pipeline.report.flow_plot import plot_flow_quality
-from pipeline.tables import arrow_table, atomic_path, column_values, write_table
+from pipeline.tables import arrow_table, column_values, write_table
 from pipeline.vision.decode import to_gray
 from pipeline.vision.flow import CameraModel, FlowConfig, finish_flow, measure_first_pass, measure_pairs
 from pipeline.vision.gyro_prior import GyroAttitude, TiltPrior, initial_tilt, static_bias
@@ -188,13 +188,13 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
         "frame": "body FLU; rotation vector of R_b0b1 from keyframe (t0) to frame (t1), chained; up_*: world up "
                  "in the body frame at t1 from the ground plane's normal; times on the IMU clock"})
     write_table(arrow_table(cols), out / "flow.parquet", FLOW_UNITS, metadata=summary)
-    with atomic_path(out / "flow_quality.png", suffix=".png") as tmp:
-        table = pq.ParquetFile(out / "flow.parquet").read()
-        plot_flow_quality({c: column_values(table, c) for c in table.column_names if c not in ("method", "reason")}, tmp)
+    # The quality plot is the report's, drawn from flow.parquet (stages.report): a plot is reproducible
+    # from the saved results, and the flow process imports no matplotlib (0.5-1 s of every run).
+    (out / "flow_quality.png").unlink(missing_ok=True)  # an earlier version's, which would no longer match
     return summary
 
 
-FLOW_CODE = ("stages/flow.py", "pipeline/vision", "pipeline/estimation", "pipeline/so3.py", "pipeline/report/flow_plot.py")
+FLOW_CODE = ("stages/flow.py", "pipeline/vision", "pipeline/estimation", "pipeline/so3.py")
 
 
 def flow_inputs(flight: Path) -> dict:

@@ -59,8 +59,12 @@ def run_report(flight: Path, out_dir: Path | None = None, flow_dir: Path | None 
         upd = pq.read_table(fuse_dir / "updates.parquet").to_pandas()
         images.append(("Where the fused tilt came from: camera (ground normal) and accelerometer updates",
                        _png(out / "updates.png", lambda p: plot_tilt_updates(upd, p, title=f"Fused filter updates: {name}"))))
-    if (flow_dir / "flow_quality.png").exists():
-        images.append(("Optical-flow quality", flow_dir / "flow_quality.png"))
+    if (flow_dir / "flow.parquet").exists():
+        from pipeline.report.flow_plot import plot_flow_quality
+
+        table = pq.read_table(flow_dir / "flow.parquet")
+        columns = {c: table.column(c).to_numpy() for c in table.column_names if c not in ("method", "reason")}
+        images.append(("Optical-flow quality", _png(out / "flow_quality.png", lambda p: plot_flow_quality(columns, p))))
     if calib_dir is not None and (Path(calib_dir) / "allan.png").exists():
         images.append(("Allan deviation of the calibration log, with the five-term fit", Path(calib_dir) / "allan.png"))
 
@@ -134,7 +138,7 @@ def main() -> None:
 
         inputs = {"attitude": file_digest(fuse_root / name / "attitude.parquet"),
                   "metrics": file_digest(fuse_root / name / "metrics.json"),
-                  "flow_png": file_digest(flow_root / name / "flow_quality.png"),
+                  "flow": file_digest(flow_root / name / "flow.parquet"),
                   "allan_png": file_digest(calib / "allan.png"), "truth": file_digest(src / name / "truth.parquet")}
         key = flight_key("report", inputs, params, REPORT_CODE)
         out = dst / name

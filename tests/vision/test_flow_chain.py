@@ -29,7 +29,8 @@ def flow_run(tmp_path_factory):
     df = pq.read_table(root / "f" / "flow.parquet").to_pandas()
     res = SimpleNamespace(t0_ns=df["t0_ns"].to_numpy(), t1_ns=df["t1_ns"].to_numpy(),
                           rotvec=df[["rx", "ry", "rz"]].to_numpy(), ok=df["ok"].to_numpy(),
-                          reason=df["reason"].tolist(), time_offset_s=summary["time_offset_s"])
+                          reason=df["reason"].tolist(), time_offset_s=summary["time_offset_s"],
+                          camera_yaml=root / "f" / "camera.yaml")
     tr = pd.read_parquet(root / "f" / "truth.parquet")
     tt = tr["t_ns"].to_numpy()
     slerp = Slerp((tt - tt[0]) * 1e-9, Rotation.from_quat(tr[["qw", "qx", "qy", "qz"]].to_numpy(), scalar_first=True))
@@ -67,3 +68,18 @@ def test_the_static_start_on_the_ground_is_measured_where_it_is_sharp(flow_run):
     assert res.ok[first].mean() > 0.8
     # What passes the gates there is close to the true (zero) rotation.
     assert np.all(err[first & res.ok] < 0.05)
+
+
+def test_the_flow_process_draws_no_plot_and_imports_no_matplotlib(flow_run, tmp_path):
+    """The quality plot is the report's (drawn from flow.parquet): the flow stage writes tables alone,
+    and its process imports neither matplotlib nor pandas (their imports were a second of every run)."""
+    import subprocess
+    import sys
+
+    res, _, _ = flow_run
+    flight = res.camera_yaml.parent
+    code = ("import sys; from pathlib import Path; from stages.flow import run_flow; "
+            f"run_flow(Path({str(flight)!r}), out_dir=Path({str(tmp_path)!r})); "
+            "sys.exit(3 if 'matplotlib' in sys.modules else 4 if 'pandas' in sys.modules else 0)")
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith(".")) == ["flow.parquet", "keyframes.parquet"]
