@@ -1,5 +1,5 @@
 """Flow speed as a user meets it: the whole `flightfuse flow` process (start-up, reading, tracking,
-fitting, the plot, writing) against the plain OpenCV loop as a process of its own (decode +
+fitting, writing; its quality plot is the report's since session 16) against the plain OpenCV loop as a process of its own (decode +
 goodFeaturesToTrack + calcOpticalFlowPyrLK every frame), both pinned to one core, alternating so
 that both see the machine's same moments; wall time and peak RSS from /usr/bin/time -v.
 
