@@ -352,8 +352,10 @@ ACCEL_BIAS_VERTICAL_SD = 0.02  # [m/s^2] the bias along the vertical from |f| - 
 # above it [s] (FilterConfig.accel_burst_s). Measured on the fused forward pass of 27 simulated flights:
 # -0.09 to 0.10 on every coupled, independent and warm-up flight, 0.31-0.55 on the eight drag_wind
 # ones (rotor drag in gusts). There fused / imu_only went 0.306 / 0.180 / 0.190 / 0.154 -> 0.242 /
-# 0.158 / 0.170 / 0.103 (seeds 5, 2, 3, 8), the others within 0.003 (their burst is longer already, from
-# the widening, or the same); 5 s per unit gave the same, 3 s is where the gain levels off.
+# 0.158 / 0.170 / 0.103 (seeds 5, 2, 3, 8; on session 15's flows), the others within 0.003 (their burst
+# is longer already, from the widening, or the same); 5 and 8 s per unit gave the same, 3 s is where
+# the gain levels off. It does not find every lasting error: drag_wind 6 (0.25) and 11 (0.39) stay
+# above a quarter of gyro integration (README, Fused attitude, session 16).
 GRAVITY_CORRELATION_LAG_S = 0.5
 GRAVITY_WHITE_RHO = 0.2
 BURST_S_PER_RHO = 3.0
