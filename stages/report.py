@@ -16,7 +16,7 @@ from pipeline.estimation.fuse import ESTIMATORS
 from pipeline.report.exports import write_attitude_mcap, write_tum
 from pipeline.report.flight_plots import plot_attitude, plot_batch_rmse, plot_bias, plot_errors, plot_tilt_updates
 from pipeline.report.html import batch_report, flight_report
-from pipeline.tables import atomic_path, write_json, write_table
+from pipeline.tables import atomic_path, column_values, write_json, write_table
 from stages.common import (file_digest, flight_logs, flight_key, is_current, load_params, prune, run_flights, run_stage,
                            write_key)
 
@@ -63,7 +63,7 @@ def run_report(flight: Path, out_dir: Path | None = None, flow_dir: Path | None 
         from pipeline.report.flow_plot import plot_flow_quality
 
         table = pq.read_table(flow_dir / "flow.parquet")
-        columns = {c: table.column(c).to_numpy() for c in table.column_names if c not in ("method", "reason")}
+        columns = {c: column_values(table, c) for c in table.column_names if c not in ("method", "reason")}
         images.append(("Optical-flow quality", _png(out / "flow_quality.png", lambda p: plot_flow_quality(columns, p))))
     if calib_dir is not None and (Path(calib_dir) / "allan.png").exists():
         images.append(("Allan deviation of the calibration log, with the five-term fit", Path(calib_dir) / "allan.png"))

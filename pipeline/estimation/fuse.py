@@ -171,8 +171,6 @@ class FilterSetup:
     init: Initial
     noise: GyroNoise  # with the warm-up term when the still start drifts
     P0: np.ndarray
-    tilt_sd: float  # the initial tilt and bias sigmas P0 was made of [rad, rad/s]
-    bias_sd: float
 
 
 def filter_setup(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, noise: GyroNoise,
@@ -202,8 +200,7 @@ def filter_setup(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, noise: G
     # pass accelerometer bias by 70 mm/s^2, and fused tilt summed over 27 simulated flights was
     # 4.92 deg against 4.74 with the truth's heading (1 deg).
     yaw_sd = np.radians(1.0)
-    return FilterSetup(segs, still, init, noise, initial_covariance(init.R0, tilt_sd, yaw_sd, bias_sd),
-                       tilt_sd, bias_sd)
+    return FilterSetup(segs, still, init, noise, initial_covariance(init.R0, tilt_sd, yaw_sd, bias_sd))
 
 
 def initial_covariance(R0: np.ndarray, tilt_sd: float, yaw_sd: float, bias_sd: float) -> np.ndarray:
@@ -508,11 +505,10 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
     info = {}
     if ahrs_config is not None:
         v0_sd = 0.05 if init.static_s > 0 else NO_STILL_VELOCITY_M_S
-        # Without a magnetometer the heading is a gauge: it starts where it is said to start (from the
-        # truth, or zero) with 1 deg. A 180-deg prior lets the linearised filter invent heading from
-        # the velocity bound (30 deg of yaw walk at rest after a 5-s wiggle on a PX4 log).
-        P0_ahrs = initial_covariance(init.R0, su.tilt_sd, np.radians(1.0), su.bias_sd)
-        ar = run_ahrs(t_ns, gyro, accel, init.R0, init.bias, P0_ahrs, noise, still, ahrs_config,
+        # P0's heading is the 1-deg gauge (filter_setup): a 180-deg prior lets the linearised AHRS
+        # invent heading from the velocity bound (30 deg of yaw walk at rest after a 5-s wiggle on a
+        # PX4 log).
+        ar = run_ahrs(t_ns, gyro, accel, init.R0, init.bias, P0, noise, still, ahrs_config,
                       accel_noise_density=accel_noise_density, v0_sigma=v0_sd, still_start=init.static_s > 0)
         out["ahrs"] = _entry(ar.forward)
         out["ahrs_smoothed"] = _entry(ar.smoothed)
