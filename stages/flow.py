@@ -170,16 +170,20 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
         for j, b_ in enumerate("xyz"):
             cols[f"cov_{a_}{b_}"] = res.cov[:, i, j]
     cols |= {"tracks": res.tracks, "inliers": res.inliers, "residual_px": res.residual_px,
-             "method": res.method, "ok": res.ok, "reason": res.reason,
+             "method": res.method, "ok": res.ok,
+             "axial_ok": res.axial_ok if res.axial_ok is not None else np.zeros(res.ok.size, bool), "reason": res.reason,
              "gyro_disagreement_deg": res.gyro_disagreement_deg, "flattened": res.flattened}
 
     summary = {
-        "pairs": int(res.ok.size), "ok": int(res.ok.sum()), "keyframes": int(res.keyframes["ok"].size),
+        "pairs": int(res.ok.size), "ok": int(res.ok.sum()),
+        "axial_ok": 0 if res.axial_ok is None else int(res.axial_ok.sum()),  # zooming: about the optical axis only
+        "keyframes": int(res.keyframes["ok"].size),
         "keyframe_rotations_ok": int(res.keyframes["ok"].sum()), "ground_normals_ok": int(res.keyframes["up_ok"].sum()),
         "time_offset_s": res.time_offset_s, "time_offset_source": res.time_offset_source,
         "time_offset_estimate_s": None if not np.isfinite(res.time_offset_estimate_s) else res.time_offset_estimate_s,
         "time_offset_estimate_sigma_s": None if not np.isfinite(res.time_offset_sigma_s) else res.time_offset_sigma_s,
         "camera_yaml_timeshift_s": model.timeshift_s, "tilt_prior": tilt is not None,
+        "optical_axis_body": [float(v) for v in model.R_body_cam[:, 2]],  # the camera's z axis in the body frame
         "undecodable_frames": len(undecodable),
         "vignetting_log_coeffs": res.vignetting,  # the flight's (stage: one first pass): log V = a x^2 + b y^2 + c r^4 (pipeline.vision.vignetting)
         "frame": "body FLU; rotation vector of R_b0b1 (body at t1 relative to body at t0); times on the IMU clock",
@@ -219,7 +223,8 @@ def main() -> None:
             line = f"{name}: no camera frames, no flow"
         else:
             s = run_flow(flight, params.get("time_offset", "auto"), out_dir=out)
-            line = (f"{name}: {s['ok']} of {s['pairs']} pairs ok; camera-IMU offset {s['time_offset_s'] * 1e3:.1f} ms "
+            axial = f" (+{s['axial_ok']} zooming, about the optical axis only)" if s["axial_ok"] else ""
+            line = (f"{name}: {s['ok']} of {s['pairs']} pairs ok{axial}; camera-IMU offset {s['time_offset_s'] * 1e3:.1f} ms "
                     f"({s['time_offset_source']}) -> {out}/")
         write_key(out, "flow", key)
         return line

@@ -75,7 +75,8 @@ def run_report(flight: Path, out_dir: Path | None = None, flow_dir: Path | None 
     facts = [("log", src.get("path", "-")), ("sha256", src.get("sha256", "-")),
              ("noise model", f"{metrics.get('noise', {}).get('source', '-')}: {metrics.get('noise_source', '-')}"),
              ("heading", metrics.get("initialisation", {}).get("heading", "-")),
-             ("flow pairs ok", "-" if not metrics.get("flow") else f"{metrics['flow']['ok']} of {metrics['flow']['pairs']}"),
+             ("flow pairs ok", "-" if not metrics.get("flow") else f"{metrics['flow']['ok']} of {metrics['flow']['pairs']}"
+              + (f" (+{metrics['flow']['axial_only']} about the optical axis only)" if metrics["flow"].get("axial_only") else "")),
              ("exports", f"trajectory.tum ({best}), attitude.mcap ({', '.join(topics)})"),
              ("frames", "quaternions w,x,y,z body FLU -> world ENU; errors about body axes")]
     if "px4_ekf2" in set(att["estimator"]):

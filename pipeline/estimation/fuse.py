@@ -235,7 +235,7 @@ class GyroScale:
 
 SCALE_MIN_ROTATION_RAD = np.radians(1.0)  # pairs turning less say more about the bias than the scale
 SCALE_MAX = 0.03  # a consumer MEMS gyro's scale error is ~0.5 %; beyond 3 % the fit is not believed
-SCALE_MAX_SIGMA = 1e-3
+SCALE_MAX_SIGMA = 1e-3  # across the camera's optical axis; about it, SCALE_PRIOR_SIGMA
 SCALE_PRIOR_SIGMA = FilterConfig.flow_scale_error  # a consumer MEMS gyro's scale-factor spread (0.5 %)
 
 
@@ -255,7 +255,12 @@ def gyro_scale_from_flow(t_ns: np.ndarray, gyro: np.ndarray, bias: np.ndarray, f
     or not it is significant: a fit to 0.05 % is a better guess than zero (a 3-sigma test left the
     yaw scale of -0.09 % uncorrected on three simulated flights, 0.3 deg of heading per full turn).
     The rotation about a downward camera's optical axis does not depend on its focal length, so it
-    is the yaw scale this finds."""
+    is the yaw scale this finds. About that axis (``flow["optical_axis_body"]``, when the flow says
+    it) the fit is combined with the prior wherever it is at least as certain as the prior: on 34
+    simulated flights its sigma there was 0.02-0.15 %, and at SCALE_MAX_SIGMA one flight with few
+    fast pairs (sigma 0.15 %) kept its +0.79 % uncorrected, 1 deg of heading after its spin. Across
+    the axis (sigma 0.2-4 % on the same flights, where the flow trades rotation with translation)
+    only a fit below SCALE_MAX_SIGMA is applied."""
     if flow is None or len(flow["t0_ns"]) == 0:
         return None
     ok = np.asarray(flow["ok"], bool)
@@ -292,7 +297,11 @@ def gyro_scale_from_flow(t_ns: np.ndarray, gyro: np.ndarray, bias: np.ndarray, f
         res = y - A @ x
         s2 = max(float(np.sum(wgt * res**2)) / max(len(y) - 2, 1), 1.0)  # never more confident than the flow
         scale[i], sigma[i] = x[0], float(np.sqrt(np.linalg.inv(ATA)[0, 0] * s2))
-    applied = (sigma < SCALE_MAX_SIGMA) & (np.abs(scale) < SCALE_MAX)
+    max_sigma = np.full(3, SCALE_MAX_SIGMA)
+    axis = flow.get("optical_axis_body")
+    if axis is not None:
+        max_sigma[np.abs(np.asarray(axis, dtype=float)) > 0.9] = SCALE_PRIOR_SIGMA
+    applied = (sigma < max_sigma) & (np.abs(scale) < SCALE_MAX)
     p2, s2 = SCALE_PRIOR_SIGMA**2, np.where(applied, sigma, 1.0) ** 2
     return GyroScale(np.where(applied, scale * p2 / (p2 + s2), 0.0), sigma, int(fast.sum()), applied)
 

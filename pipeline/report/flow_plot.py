@@ -36,8 +36,12 @@ def plot_flow_quality(df, path, title: str = "") -> None:
     for a in ax[1:3]:
         # Minor ticks on the log axes are a third of the drawing (a tick object each), for no reading.
         a.yaxis.set_minor_locator(matplotlib.ticker.NullLocator())
-    ax[3].fill_between(t, 0, 1, where=~ok, color="tab:red", alpha=0.5, step="mid", label="not ok")
+    axial = df["axial_ok"].astype(bool) if "axial_ok" in df else np.zeros(ok.size, bool)
+    ax[3].fill_between(t, 0, 1, where=~ok & ~axial, color="tab:red", alpha=0.5, step="mid", label="not ok")
     ax[3].fill_between(t, 0, 1, where=ok, color="tab:green", alpha=0.3, step="mid", label="ok")
+    if axial.any():
+        ax[3].fill_between(t, 0, 1, where=axial, color="tab:blue", alpha=0.4, step="mid",
+                           label="zooming: about the optical axis only")
     ax[3].set_yticks([])
     ax[3].set_xlabel("time [s]")
     ax[3].legend(fontsize=8, loc="upper right")

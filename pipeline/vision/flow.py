@@ -59,12 +59,16 @@ class FlowConfig:
     # the least-squares covariance is optimistic; this factor, measured on simulated flights (median
     # NEES of ok measurements), makes it honest.
     cov_scale: float = 2.0
-    # Scale change between frames (|t_z / d|: a climb or descent near the ground): Lucas-Kanade's
-    # translational patches are then biased, by about zoom_error_deg x |t_z/d| degrees in rotation
-    # (measured on simulated climbs: 0.02-0.06 deg a pair at 3-6 % zoom a frame), always the same way
-    # for a whole climb. The bias is added to the covariance; beyond max_zoom the pair is flagged.
+    # Scale change between frames (|t_z / d|: a climb or descent near the ground): the rotation across
+    # the optical axis is then biased, by about zoom_error_deg x |t_z/d| degrees (measured on
+    # simulated climbs: 0.02-0.06 deg a pair at 3-6 % zoom a frame), the same way for a whole climb;
+    # that is added to the covariance of those two axes. The rotation about the optical axis, which
+    # a zoom (radial) does not trade with, errs by 0.002 deg rms on such pairs: beyond max_zoom a
+    # pair is used about that axis alone (axial_ok; its covariance across it widened by
+    # axial_across_deg), not flagged, so that a climb does not lose the heading.
     zoom_error_deg: float = 1.0
     max_zoom: float = 0.03
+    axial_across_deg: float = 5.0
     # Translation (u = t/d, the fit's) trades with the rotation about the axes across the optical axis
     # (a small tilt and a small shift move the image alike; the plane's perspective separates them only
     # partly): errors of ~0.5 deg x |u| a pair were measured in forward flight, the same sign for a
@@ -89,6 +93,11 @@ class FlowConfig:
     # Where the camera turns about its optical axis by more than this between frames [deg], the
     # previous frame is turned by the gyro's prediction before tracking (KltTracker.step's warp).
     warp_turn_deg: float = 0.25
+    # Where the last pair's plane fit zoomed by more than this (|t_z / d| a frame: a climb or descent
+    # near the ground), the prediction and the warp also carry that pair's translation over the plane
+    # (its zoom), which the gyro cannot see: Lucas-Kanade's translational window then no longer sees
+    # its texture scale within it, which leaned the tracks (0 or None: never).
+    warp_zoom: float | None = 0.005
 
 
 @dataclass
@@ -116,14 +125,20 @@ class FlowResult:
     # the flight from the flow stage; one per span when each span measured its own).
     flattened: np.ndarray | None = None
     vignetting: list | None = None
+    # Pairs not ok as a whole whose rotation about the optical axis is (zooming beyond max_zoom): their
+    # covariance across the axis is wide. The filter takes them with the ok ones.
+    axial_ok: np.ndarray | None = None
 
 
-def _predictor(model: CameraModel, R_c0c1: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
-    R10 = R_c0c1.T
+def _predictor(model: CameraModel, R_c0c1: np.ndarray, u: np.ndarray | None = None,
+               n: np.ndarray | None = None) -> Callable[[np.ndarray], np.ndarray]:
+    """Pixels of the previous frame -> their predicted pixels in the next: the rotation R_c0c1 alone,
+    or with ``u`` (t/d) and the plane's normal ``n`` the plane's homography R10 + u n^T."""
+    H = R_c0c1.T if u is None else R_c0c1.T + np.outer(u, n)
 
     def predict(pts: np.ndarray) -> np.ndarray:
         x = cv2.undistortPoints(pts.reshape(-1, 1, 2).astype(np.float64), model.K, model.dist).reshape(-1, 2)
-        X = np.column_stack([x, np.ones(x.shape[0])]) @ R10.T
+        X = np.column_stack([x, np.ones(x.shape[0])]) @ H.T
         img, _ = cv2.projectPoints(X, np.zeros(3), np.zeros(3), model.K, model.dist)
         return img.reshape(-1, 2)
 
@@ -210,10 +225,13 @@ def _tracked(tracker: KltTracker, img: np.ndarray, prev_mean: float | None, pred
     return tracker.step(img_m, predict, warp), img_m, cur_mean
 
 
-def turning_warp(model: CameraModel, prior_c: np.ndarray | None, predict, min_turn_rad: float) -> np.ndarray | None:
+def turning_warp(model: CameraModel, prior_c: np.ndarray | None, predict, min_turn_rad: float,
+                 zooming: bool = False) -> np.ndarray | None:
     """The predicted image motion between two frames as a similarity (2, 3) where the camera turns
-    about its optical axis by more than ``min_turn_rad`` between them, else None."""
-    if prior_c is None or min_turn_rad <= 0 or abs(np.arctan2(prior_c[1, 0], prior_c[0, 0])) < min_turn_rad:
+    about its optical axis by more than ``min_turn_rad`` between them or the prediction zooms
+    (``zooming``), else None."""
+    if prior_c is None or (not zooming and (min_turn_rad <= 0 or abs(np.arctan2(prior_c[1, 0], prior_c[0, 0]))
+                                            < min_turn_rad)):
         return None
     w, h = 2.0 * model.K[0, 2] + 1.0, 2.0 * model.K[1, 2] + 1.0  # the principal point near the centre
     grid = np.array([[x, y] for x in (0.2 * w, 0.5 * w, 0.8 * w) for y in (0.2 * h, 0.5 * h, 0.8 * h)])
@@ -302,16 +320,21 @@ def _measure(frames, model: CameraModel, gyro: GyroAttitude | None, cfg: FlowCon
     essential_wait = 0  # frames before the essential-matrix fallback may be tried again
     down_w, down_t = None, None  # the latest measured ground normal, in the tilt prior's world frame
     restart = None  # first pass: the first moving pair's first frame
+    zoom_un = None  # the last pair's (t/d, the plane's normal) where it zoomed by more than cfg.warp_zoom
     i = -1
     for i, (t_cam, img) in enumerate(frames):
         prior_c, predict = _gyro_prediction(model, gyro, prev_t, t_cam, shift_ns)
+        zooming = prior_c is not None and zoom_un is not None and restart is None
+        if zooming:
+            # Over one frame t/d changes little: the last pair's, turned into this pair's first frame.
+            predict = _predictor(model, prior_c, prior_c.T @ zoom_un[0], zoom_un[1])
         if given is not None and i == 0:
             flat = flat_field(img.shape[:2], model.K, vignetting)
         if flat is not None:
             img = cv2.multiply(img, flat, dtype=cv2.CV_8U)
         # Past the leading still frames the first pass tracks as it always did (no warp, no fit): its
         # brightness observations, and so the vignetting, are those of a plain tracker.
-        warp = turning_warp(model, prior_c, predict, np.radians(cfg.warp_turn_deg)) if restart is None else None
+        warp = turning_warp(model, prior_c, predict, np.radians(cfg.warp_turn_deg), zooming) if restart is None else None
         step, img_m, cur_mean = _tracked(tracker, img, prev_mean if prev_img is not None else None, predict, warp)
         if observing and step is not None and step.ids.size:
             moving_frames += _observe_brightness(obs, i, step, img_m)
@@ -354,6 +377,8 @@ def _measure(frames, model: CameraModel, gyro: GyroAttitude | None, cfg: FlowCon
                 essential_wait = 20
             good = fr.method == "homography" and fr.inliers >= cfg.min_inliers
             u_prev = fr.u if (good and cfg.smooth_translation) else None  # restarts after a bad pair
+            zoom_un = (fr.u, n_prior) if (good and n_prior is not None and cfg.warp_zoom and fr.u is not None
+                                          and abs(fr.u[2]) > cfg.warp_zoom) else None
             kms = []
             if kcfg is not None:
                 still_open = []
@@ -434,23 +459,22 @@ def finish_flow(rows: list[tuple[int, int, object]], model: CameraModel, gyro: G
     # translation that trades with the rotation.
     u = np.array([r[2].u if r[2].u is not None else np.zeros(3) for r in rows], dtype=np.float64).reshape(n, 3)
     zoom = np.abs(u[:, 2])
-    cov = cov + (np.radians(cfg.zoom_error_deg) * zoom)[:, None, None] ** 2 * np.eye(3)[None]
+    across = R_bc @ np.diag([1.0, 1.0, 0.0]) @ R_bc.T  # the camera's x and y axes, in the body frame
+    cov = cov + (np.radians(cfg.zoom_error_deg) * zoom)[:, None, None] ** 2 * across[None]
     tracks = np.array([r[2].tracks for r in rows], dtype=np.int64)
     inliers = np.array([r[2].inliers for r in rows], dtype=np.int64)
     resid = np.array([r[2].residual_px for r in rows], dtype=np.float64)
     method = [r[2].method for r in rows]
 
     ok, reason = _quality(cfg, method, tracks, inliers, resid, cov)
-    across = R_bc @ np.diag([1.0, 1.0, 0.0]) @ R_bc.T  # the camera's x and y axes, in the body frame
     cov = cov + (np.radians(cfg.translation_error_deg) * np.linalg.norm(u, axis=1))[:, None, None] ** 2 * across[None]
-    for j in np.nonzero(ok & (zoom > cfg.max_zoom))[0]:
-        ok[j] = False
-        reason[j] = f"zooming {100 * zoom[j]:.1f} % a frame (climb or descent near the ground)"
+    zooming = ok & (zoom > cfg.max_zoom)
+    cov[zooming] += np.radians(cfg.axial_across_deg) ** 2 * across
     # Time: the offset from the data, or as given.
     est, est_sigma = float("nan"), float("nan")
     if gyro is not None and n:
         est, est_sigma, _ = estimate_time_offset(gyro, t0c + int(round(shift0 * 1e9)), t1c + int(round(shift0 * 1e9)),
-                                                 rotvec, ok.copy())
+                                                 rotvec, ok & ~zooming)
         if np.isfinite(est):
             est += shift0
     if cfg.time_offset == "auto" and np.isfinite(est):
@@ -473,12 +497,17 @@ def finish_flow(rows: list[tuple[int, int, object]], model: CameraModel, gyro: G
         for j in np.nonzero(bad & ok)[0]:
             reason[j] = f"disagrees with the gyro by {disagreement[j]:.2f} deg"
         ok &= ~bad
+    # The gyro gate judged the zooming pairs with the others; those it kept count about the axis only.
+    axial_ok = ok & zooming
+    for j in np.nonzero(axial_ok)[0]:
+        reason[j] = f"zooming {100 * zoom[j]:.1f} % a frame: used about the optical axis only"
+    ok &= ~zooming
     keyframes = _keyframe_table([km for r in rows if len(r) > 3 for km in r[3]], R_bc, shift, gyro, cfg)
     flattened = np.array([len(r) > 4 and r[4] is not None for r in rows], dtype=bool)
     spans = {tuple(np.round(r[4], 6)) for r in rows if len(r) > 4 and r[4] is not None}
     return FlowResult(t0, t1, rotvec, cov, tracks, inliers, resid, method, ok, reason, float(offset), float(est),
                       float(est_sigma), source, disagreement, keyframes, flattened=flattened,
-                      vignetting=[[float(c) for c in v] for v in sorted(spans)])
+                      vignetting=[[float(c) for c in v] for v in sorted(spans)], axial_ok=axial_ok)
 
 
 def gyro_disagreement_deg(gyro: GyroAttitude | None, t0: np.ndarray, t1: np.ndarray, rotvec: np.ndarray) -> np.ndarray:

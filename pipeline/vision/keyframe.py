@@ -54,6 +54,15 @@ class KeyframeConfig:
     max_sigma_deg: float = 0.5  # normals less certain than this are not worth an update
     max_rot_sigma_deg: float = 0.2
     level_gate_deg: float = 6.0  # a normal this far from the predicted vertical: the ground is not level
+    # The baseline's scale change |t_z / d| (a climb or descent near the ground) above which the normal
+    # is flagged: tracks followed through that much zoom have drifted off their features (each step
+    # leans a little, pipeline.vision.tracker), and the plane's perspective, which the normal is read
+    # from, is what that drift bends. On 27 simulated flights tracked with the zoom in the prediction,
+    # normals over baselines zooming by more than 50 % (climbs within a few metres of the ground) erred
+    # by 2.2 deg median, 6 times their sigma; by 10-30 %, 0.3 deg median, one of 90 beyond 4 sigma.
+    # Flagging from 10 % on cost the drag_wind flights (gusts: there the accelerometer does not keep
+    # the vertical in a climb): fused 0.299 -> 0.350 deg on seed 11, 0.193 -> 0.283 on seed 10.
+    max_zoom: float = 0.3
     # The least-squares covariance ignores the correlation of neighbouring tracks' errors; this
     # factor (measured as the median NEES of the simulated flights' measurements) makes it honest.
     cov_scale: float = 2.0
@@ -184,6 +193,8 @@ def keyframe_measurement(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist
     why = ""
     if not with_normal or parallax < config.min_parallax:
         why = f"too little parallax ({parallax:.3f})"
+    elif abs(u[2]) > config.max_zoom:
+        why = f"zooming {100 * abs(u[2]):.0f} % over the baseline (climb or descent near the ground)"
     elif rms_px > config.max_residual_px:
         why = f"not one plane (residual {rms_px:.2f} px)"
     elif not np.isfinite(sigma) or sigma > config.max_sigma_deg:

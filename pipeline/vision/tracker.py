@@ -187,9 +187,14 @@ class KltTracker:
             # Lucas-Kanade's window only translates: where the image turns between frames (a yaw
             # spin turns a downward camera's image about its centre) the window's texture turns
             # within it, and the track slips back against the turn, a bias of one sign in every
-            # pair (the flow under-turned hover spins by 0.03-0.05 %). The previous frame turned
-            # by the gyro's prediction first leaves Lucas-Kanade the residual only.
-            src = cv2.warpAffine(self._img, warp, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR,
+            # pair (the flow under-turned hover spins by 0.03-0.05 %); where it zooms (a climb near
+            # the ground) the texture scales within it, and every track leans. The previous frame
+            # turned (and scaled) by the prediction first leaves Lucas-Kanade the residual only.
+            # Bicubic: the bilinear warp smooths the previous frame by a sub-pixel phase that varies
+            # over the image, which the current frame is not, and through a climb's warped frames
+            # the keyframes' tracks drifted: on 27 simulated flights 11 ground normals over
+            # climbing baselines erred by more than 4 sigma (up to 2.5 deg), against 1 bicubic.
+            src = cv2.warpAffine(self._img, warp, (img.shape[1], img.shape[0]), flags=cv2.INTER_CUBIC,
                                  borderMode=cv2.BORDER_REPLICATE)
             prev = (self._pts @ warp[:, :2].T.astype(np.float32) + warp[:, 2].astype(np.float32)).reshape(-1, 1, 2)
         if predict is not None:

@@ -282,6 +282,31 @@ def test_the_flows_yaw_scale_is_applied_when_well_determined_even_if_small():
 
 
 
+def test_a_yaw_scale_from_few_fast_pairs_is_applied_about_the_optical_axis():
+    """+0.8 % of yaw scale seen through noisier flow (a flight with few fast pairs): the fit's sigma
+    (~0.15 %) is above SCALE_MAX_SIGMA but well below the 0.5 % prior. About the camera's optical
+    axis, which the flow says, it is combined with the prior; without the axis it is not applied."""
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.estimation.fuse import SCALE_MAX_SIGMA, SCALE_PRIOR_SIGMA, gyro_scale_from_flow
+
+    scale = np.array([0.0, 0.0, 0.008])
+    t, gyro, accel, R_true = _survey_imu(np.zeros(3), scale)
+    rng = np.random.default_rng(2)
+    k0 = np.arange(0, t.size - 10, 10)
+    k1 = k0 + 10
+    rel = (Rotation.from_matrix(R_true[k0]).inv() * Rotation.from_matrix(R_true[k1])).as_rotvec()
+    sd = np.radians(0.03)
+    flow = {"t0_ns": t[k0], "t1_ns": t[k1], "rotvec": rel + rng.normal(0, sd, rel.shape),
+            "cov": np.tile(np.eye(3) * sd**2, (k0.size, 1, 1)), "ok": np.ones(k0.size, bool)}
+    blind = gyro_scale_from_flow(t, gyro, np.zeros(3), flow)
+    assert SCALE_MAX_SIGMA < blind.sigma[2] < 0.5 * SCALE_PRIOR_SIGMA
+    assert not blind.applied[2] and blind.scale[2] == 0.0
+    down = gyro_scale_from_flow(t, gyro, np.zeros(3), flow | {"optical_axis_body": np.array([0.02, -0.01, -1.0])})
+    assert down.applied[2] and abs(down.scale[2] - scale[2]) < 3.0 * down.sigma[2]
+    assert not down.applied[:2].any()  # across the optical axis the bound stays
+
+
 def test_the_camera_tilt_update_leaves_the_accelerometer_bias_alone():
     """A Schmidt update: the estimated block's covariance is the Kalman update's, the considered
     block (the accelerometer bias) and its estimate are untouched."""

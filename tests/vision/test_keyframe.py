@@ -111,3 +111,45 @@ def test_translation_adds_variance_across_the_optical_axis_only():
     np.testing.assert_allclose(extra[:2], (np.radians(cfg.translation_error_deg) * 0.01) ** 2, rtol=1e-9)
     assert abs(extra[2]) < 1e-18  # the heading (about the optical axis, body z) keeps its variance
     assert res.ok.all()
+
+
+def test_a_zooming_pair_is_used_about_the_optical_axis_only():
+    from pipeline.vision.flow import CameraModel, FlowConfig, finish_flow
+    from pipeline.vision.rotation import FlowRotation
+
+    R_bc = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    model = CameraModel(np.array([[420.0, 0, 320], [0, 420.0, 240], [0, 0, 1]]), np.zeros(5), R_bc)
+    cov = np.eye(3) * np.radians(0.005) ** 2
+    cfg = FlowConfig(keyframe=None, time_offset=0.0)
+    # Odd pairs climb near the ground (5 % zoom a frame, beyond max_zoom), even ones 1 %.
+    zooms = [0.01 if k % 2 == 0 else 0.05 for k in range(20)]
+    rows = [(k * 50_000_000, (k + 1) * 50_000_000,
+             FlowRotation(np.eye(3), cov, 150, 150, 0.2, "homography", np.array([0.0, 0.0, z])), [])
+            for k, z in enumerate(zooms)]
+    res = finish_flow(rows, model, None, cfg)
+    assert res.ok[0::2].all() and not res.ok[1::2].any()
+    assert res.axial_ok[1::2].all() and not res.axial_ok[0::2].any()
+    assert all(r.endswith("used about the optical axis only") for r in np.array(res.reason)[1::2])
+    base = cfg.cov_scale * np.radians(0.005) ** 2
+    slow, fast = np.diag(res.cov[0]) - base, np.diag(res.cov[1]) - base
+    # The zoom's bias term goes across the optical axis (body x, y here), never about it (body z).
+    # (with the translation's term: here the translation is the zoom, |u| = t_z / d)
+    np.testing.assert_allclose(slow[:2], (np.radians(cfg.zoom_error_deg) * 0.01) ** 2
+                               + (np.radians(cfg.translation_error_deg) * 0.01) ** 2, rtol=1e-9)
+    assert abs(slow[2]) < 1e-18 and abs(fast[2]) < 1e-18
+    # Beyond max_zoom the across-axis variance is wide: only the heading is taken from the pair.
+    assert np.all(fast[:2] > np.radians(cfg.axial_across_deg) ** 2)
+
+
+def test_a_baseline_zooming_near_the_ground_gives_no_normal():
+    # A climb from 1 to 1.5 m over a keyframe baseline (t/d 0.5 along the optical axis), a plane
+    # tilted 3 deg: the tracks' drift through that much zoom bends the perspective the normal is
+    # read from (on simulated climbs such normals erred by ~2 deg, 6 sigma), so none is given.
+    n0 = rotvec_to_matrix(np.radians([3.0, 0.0, 0.0])) @ np.array([0.0, 0.0, 1.0])
+    p0, p1 = _views(n0, 1.0, np.eye(3), np.array([0.02, 0.0, 0.5]))
+    m = keyframe_measurement(p0, p1, K, DIST, np.eye(3), n0)
+    assert not m.ok and m.reason.startswith("zooming"), m.reason
+    assert m.rot_ok  # the rotation is still measured
+    # The same plane over a climb of a tenth of the height keeps its normal's check to the others.
+    p0, p1 = _views(n0, 25.0, np.eye(3), np.array([4.0, 3.0, 2.5]))
+    assert keyframe_measurement(p0, p1, K, DIST, np.eye(3), n0).ok

@@ -156,3 +156,34 @@ def test_the_carried_translation_tracks_on_the_base_level_as_the_pyramid_does():
     assert carried.size >= 0.98 * pyramid.size  # no tracks lost for the missing level
     # Measured against the true image motion: median 0.042 / 0.042 px, p99 0.19 / 0.19 px.
     assert np.median(carried) <= 1.05 * np.median(pyramid) and np.quantile(carried, 0.99) <= 1.1 * np.quantile(pyramid, 0.99)
+
+
+def test_the_zoom_carried_into_the_prediction_halves_a_low_climbs_track_errors():
+    """A climb from 0.5 m at 5 % a frame, no rotation: Lucas-Kanade's window only translates, so the
+    texture scaling within it leans every track. The plane's homography (the last pair's t/d, as the
+    flow stage carries it) in the prediction and the warp leaves it the residual only."""
+    renderer = FrameRenderer(CAMERA, MOUNT, make_ground_texture(1024, 0.06, seed=5), noise_std=2.0)
+    rng = np.random.default_rng(1)
+    heights = 0.5 * 1.05 ** np.arange(30)
+    poses = [(np.eye(3), np.array([3.0, 4.0, z])) for z in heights]
+    images = [renderer.render(R, p, rng=rng) for R, p in poses]
+    model = CameraModel(CAMERA.K, CAMERA.dist, MOUNT.R_body_cam)
+    still = np.eye(3)
+
+    def median_error_px(zoom: bool) -> float:
+        tracker, errs = KltTracker(TrackerConfig()), []
+        for k, img in enumerate(images):
+            predict, warp = (_predictor(model, still) if k else None), None
+            if k and zoom:
+                # x1 ~ (I + u n^T) x0 for the ground below (n the optical axis): u_z = d1 / d0 - 1.
+                u = np.array([0.0, 0.0, heights[k] / heights[k - 1] - 1.0])
+                predict = _predictor(model, still, u, np.array([0.0, 0.0, 1.0]))
+                warp = turning_warp(model, still, predict, np.radians(FlowConfig().warp_turn_deg), zooming=True)
+            step = tracker.step(img, predict, warp)
+            if step is not None and k:
+                errs.append(np.linalg.norm(step.cur - _ground_truth_cur(renderer, poses[k - 1], poses[k], step.prev), axis=1))
+        return float(np.median(np.concatenate(errs)))
+
+    plain, predicted = median_error_px(False), median_error_px(True)
+    assert plain > 0.06  # the lean this guards against (0.085 px here)
+    assert predicted < 0.6 * plain  # 0.041 px
