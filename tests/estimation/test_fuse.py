@@ -256,6 +256,19 @@ def test_the_first_turns_find_the_accelerometer_bias_that_the_still_start_takes_
     assert accel_bias_from_flight(t, gyro, accel, su_moving, FilterConfig(use_flow=False), None) is None
 
 
+def _survey_flow(t: np.ndarray, R_true: np.ndarray, sd_deg: float, seed: int) -> dict:
+    """Flow pairs at 20 fps over a 200-Hz log: the true relative rotations (body), sd_deg of noise."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    k0 = np.arange(0, t.size - 10, 10)
+    k1 = k0 + 10
+    rel = (Rotation.from_matrix(R_true[k0]).inv() * Rotation.from_matrix(R_true[k1])).as_rotvec()
+    sd = np.radians(sd_deg)
+    return {"t0_ns": t[k0], "t1_ns": t[k1], "rotvec": rel + rng.normal(0, sd, rel.shape),
+            "cov": np.tile(np.eye(3) * sd**2, (k0.size, 1, 1)), "ok": np.ones(k0.size, bool)}
+
+
 def test_the_flows_yaw_scale_is_applied_when_well_determined_even_if_small():
     """-0.04 % of yaw scale, 0.14 deg of heading a full turn, is about 2 sigma of its own fit here: not
     significant, still a better guess than zero, so applied (combined with the 0.5 % prior)."""
@@ -263,16 +276,7 @@ def test_the_flows_yaw_scale_is_applied_when_well_determined_even_if_small():
 
     scale = np.array([0.0, 0.0, -0.0004])
     t, gyro, accel, R_true = _survey_imu(np.zeros(3), scale)
-    # Flow pairs at 20 fps: the true relative rotation (body), 0.003 deg noise.
-    rng = np.random.default_rng(1)
-    k0 = np.arange(0, t.size - 10, 10)
-    k1 = k0 + 10
-    from scipy.spatial.transform import Rotation
-
-    rel = (Rotation.from_matrix(R_true[k0]).inv() * Rotation.from_matrix(R_true[k1])).as_rotvec()
-    sd = np.radians(0.003)
-    flow = {"t0_ns": t[k0], "t1_ns": t[k1], "rotvec": rel + rng.normal(0, sd, rel.shape),
-            "cov": np.tile(np.eye(3) * sd**2, (k0.size, 1, 1)), "ok": np.ones(k0.size, bool)}
+    flow = _survey_flow(t, R_true, 0.003, seed=1)
     gs = gyro_scale_from_flow(t, gyro, np.zeros(3), flow)
     print(gs)
     assert abs(gs.scale[2]) < 3.0 * gs.sigma[2]  # not significant
@@ -286,19 +290,11 @@ def test_a_yaw_scale_from_few_fast_pairs_is_applied_about_the_optical_axis():
     """+0.8 % of yaw scale seen through noisier flow (a flight with few fast pairs): the fit's sigma
     (~0.15 %) is above SCALE_MAX_SIGMA but well below the 0.5 % prior. About the camera's optical
     axis, which the flow says, it is combined with the prior; without the axis it is not applied."""
-    from scipy.spatial.transform import Rotation
-
     from pipeline.estimation.fuse import SCALE_MAX_SIGMA, SCALE_PRIOR_SIGMA, gyro_scale_from_flow
 
     scale = np.array([0.0, 0.0, 0.008])
     t, gyro, accel, R_true = _survey_imu(np.zeros(3), scale)
-    rng = np.random.default_rng(2)
-    k0 = np.arange(0, t.size - 10, 10)
-    k1 = k0 + 10
-    rel = (Rotation.from_matrix(R_true[k0]).inv() * Rotation.from_matrix(R_true[k1])).as_rotvec()
-    sd = np.radians(0.03)
-    flow = {"t0_ns": t[k0], "t1_ns": t[k1], "rotvec": rel + rng.normal(0, sd, rel.shape),
-            "cov": np.tile(np.eye(3) * sd**2, (k0.size, 1, 1)), "ok": np.ones(k0.size, bool)}
+    flow = _survey_flow(t, R_true, 0.03, seed=2)
     blind = gyro_scale_from_flow(t, gyro, np.zeros(3), flow)
     assert SCALE_MAX_SIGMA < blind.sigma[2] < 0.5 * SCALE_PRIOR_SIGMA
     assert not blind.applied[2] and blind.scale[2] == 0.0
