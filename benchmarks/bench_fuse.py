@@ -33,7 +33,7 @@ def main() -> None:
     if (flow_dir / "flow.parquet").exists():
         from stages.fuse import flow_measurements
 
-        one = flow_measurements(pq.read_table(flow_dir / "flow.parquet").to_pandas())
+        one = flow_measurements(pq.read_table(flow_dir / "flow.parquet"))
         flow = {"t0_ns": np.concatenate([one["t0_ns"] + k * span for k in range(10)]),
                 "t1_ns": np.concatenate([one["t1_ns"] + k * span for k in range(10)]),
                 "rotvec": np.tile(one["rotvec"], (10, 1)), "cov": np.tile(one["cov"], (10, 1, 1)),

@@ -46,15 +46,20 @@ def noise_request(noise_file: Path | None = None, datasheet: str | None = None,
     return NoiseRequest(document, datasheet, dict(values or {}))
 
 
-def flow_measurements(fl) -> dict:
-    """flow.parquet's rows as the filter takes them: t0_ns, t1_ns, rotvec (n, 3), cov (n, 3, 3), ok (the
-    pairs used: ok, and those usable about the optical axis alone, whose covariance is wide across it);
-    and the camera's tilt measurements where the flow has them (up_t_ns, up (m, 3), up_cov (m, 3, 3))."""
-    ok = fl["ok"].to_numpy(dtype=bool)
-    if "axial_ok" in fl:  # written since session 17
-        ok = ok | fl["axial_ok"].to_numpy(dtype=bool)
+def flow_measurements(table: pa.Table) -> dict:
+    """flow.parquet (its table) as the filter takes it: t0_ns, t1_ns, rotvec (n, 3), cov (n, 3, 3), ok (the
+    pairs used: ok, and those usable about the optical axis alone, whose covariance is wide across it),
+    axial_ok (those), and optical_axis_body (3,) where the flow stage wrote it; with_keyframes adds
+    the camera's tilt measurements (up_t_ns, up (m, 3), up_cov (m, 3, 3))."""
+    fl = table.to_pandas()
+    # Both written since session 17.
+    axial = fl["axial_ok"].to_numpy(dtype=bool) if "axial_ok" in fl else np.zeros(len(fl), bool)
     out = {"t0_ns": fl["t0_ns"].to_numpy(), "t1_ns": fl["t1_ns"].to_numpy(), "rotvec": fl[["rx", "ry", "rz"]].to_numpy(),
-           "cov": fl[[f"cov_{i}{j}" for i in "xyz" for j in "xyz"]].to_numpy().reshape(-1, 3, 3), "ok": ok}
+           "cov": fl[[f"cov_{i}{j}" for i in "xyz" for j in "xyz"]].to_numpy().reshape(-1, 3, 3),
+           "ok": fl["ok"].to_numpy(dtype=bool) | axial, "axial_ok": axial}
+    meta = json.loads((table.schema.metadata or {}).get(b"flightfuse", b"{}"))
+    if meta.get("optical_axis_body") is not None:
+        out["optical_axis_body"] = np.asarray(meta["optical_axis_body"], dtype=float)
     return out
 
 
@@ -93,15 +98,8 @@ def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None
     model = resolve(request, t, g, a)
     noise = model.gyro
     flow = None
-    axial_only = 0
     if (flow_dir / "flow.parquet").exists():
-        table = pq.read_table(flow_dir / "flow.parquet")
-        fl = table.to_pandas()
-        flow = flow_measurements(fl)
-        meta = json.loads((table.schema.metadata or {}).get(b"flightfuse", b"{}"))
-        if meta.get("optical_axis_body") is not None:  # written since session 17
-            flow["optical_axis_body"] = np.asarray(meta["optical_axis_body"], dtype=float)
-        axial_only = int(fl["axial_ok"].sum()) if "axial_ok" in fl else 0
+        flow = flow_measurements(pq.read_table(flow_dir / "flow.parquet"))
         if (flow_dir / "keyframes.parquet").exists():
             flow = with_keyframes(flow, pq.read_table(flow_dir / "keyframes.parquet").to_pandas())
     truth = pq.read_table(flight / "truth.parquet").to_pandas() if (flight / "truth.parquet").exists() else None
@@ -164,8 +162,9 @@ def run_fuse(flight: Path, noise_file: Path | None = None, datasheet: str | None
     rate = 1e9 / float(np.median(np.diff(t)))
     result = {"noise_source": model.description, "noise": model.summary(rate), "initialisation": {"static_start_s": init.static_s,
                                                                "heading": init.heading_source, "notes": init.notes},
-              "flow": None if flow is None else {"pairs": int(flow["ok"].size), "ok": int(flow["ok"].sum()) - axial_only,
-                                                 "axial_only": axial_only},
+              "flow": None if flow is None else {"pairs": int(flow["ok"].size),
+                                                 "ok": int((flow["ok"] & ~flow["axial_ok"]).sum()),
+                                                 "axial_only": int(flow["axial_ok"].sum())},
               "filters": info, "estimators": {}}
     # Every fallback taken, by name, so that no run silently differs from what was asked for.
     fallbacks = []

@@ -230,8 +230,10 @@ def turning_warp(model: CameraModel, prior_c: np.ndarray | None, predict, min_tu
     """The predicted image motion between two frames as a similarity (2, 3) where the camera turns
     about its optical axis by more than ``min_turn_rad`` between them or the prediction zooms
     (``zooming``), else None."""
-    if prior_c is None or (not zooming and (min_turn_rad <= 0 or abs(np.arctan2(prior_c[1, 0], prior_c[0, 0]))
-                                            < min_turn_rad)):
+    if prior_c is None:
+        return None
+    turning = min_turn_rad > 0 and abs(np.arctan2(prior_c[1, 0], prior_c[0, 0])) >= min_turn_rad
+    if not (turning or zooming):
         return None
     w, h = 2.0 * model.K[0, 2] + 1.0, 2.0 * model.K[1, 2] + 1.0  # the principal point near the centre
     grid = np.array([[x, y] for x in (0.2 * w, 0.5 * w, 0.8 * w) for y in (0.2 * h, 0.5 * h, 0.8 * h)])
