@@ -128,9 +128,13 @@ class FilterConfig:
     # gravity then pulled the tilt more: fused tilt 0.36 -> 0.65 deg on the simulated kinds.)
     # Per axis of the pair's rotation (sigma_i = e |r_i|: a yaw turn does not widen roll and pitch).
     # The scale fit's own residual once corrected (~0.05 % about the optical axis) was tried in its
-    # place: 0.24 deg worse summed over five warm-up flights, the flow's own turn errors then going
-    # into the heading.
+    # place, earlier: 0.24 deg worse summed over five warm-up flights, the flow's own turn errors then
+    # going into the heading. With a floor of 0.1 % it is better (flow_scale_error_axes).
     flow_scale_error: float = 0.005
+    # The same per axis of the body (x, y, z), where the gyro's scale has been measured and removed
+    # (fuse.gyro_scale_from_flow): what is left of it there (fuse.SCALE_RESIDUAL_FLOOR at least).
+    # None: flow_scale_error on every axis.
+    flow_scale_error_axes: tuple[float, float, float] | None = None
     # Floor on each flow pair's sigma: the pairs now reach 0.003-0.004 deg median error over textured
     # ground (0.005 held them back: nine simulated flights' fused RMSE summed 5.31 deg against 5.18
     # at 0.0025 and 5.17 with no floor).
@@ -845,7 +849,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
                     for r in range(3):
                         for c in range(3):
                             FRm[r, c] = flow_cov[j, r, c]
-                        FRm[r, r] += flow_floor**2 + (flow_scale_error * flow_r[j, r]) ** 2
+                        FRm[r, r] += flow_floor**2 + (flow_scale_error[r] * flow_r[j, r]) ** 2
                     # T = J Pbb0; JPJ = T J^T; C = [R01^T P0b J^T + JPJ + Sig ; T^T] (Pbb0 symmetric).
                     _mm3(J, Pbb0, FT)
                     _mm3T(FT, J, FJPJ)
@@ -1081,7 +1085,9 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         bool(config.use_accel), bool(config.use_flow and len(order) > 0), float(config.accel_noise_rad),
         float(config.accel_gate_g), float(config.accel_gate_rate), float(config.flow_gate),
         max(int(round(config.accel_window_s / max(np.median(np.diff(t_ns)) * 1e-9, 1e-6))), 1),
-        float(config.flow_scale_error), float(config.flow_floor_rad), int(config.recover_after),
+        np.asarray(config.flow_scale_error_axes if config.flow_scale_error_axes is not None
+                   else (config.flow_scale_error,) * 3, dtype=np.float64), float(config.flow_floor_rad),
+        int(config.recover_after),
         float(config.recover_bias_rad_s), np.ascontiguousarray(still, dtype=np.int64), float(noise.white**2),
         float(config.accel_tilt_floor_rad**2) if config.use_accel else 0.0, bool(config.adaptive_noise),
         float(config.adapt_weight_accel), float(config.adapt_weight_flow), float(config.accel_gate),

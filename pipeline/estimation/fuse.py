@@ -232,11 +232,26 @@ class GyroScale:
     pairs: int  # flow pairs with rotation enough to inform it
     applied: np.ndarray  # (3,) bool: well determined and plausible, so corrected
 
+    @property
+    def residual_sigma(self) -> np.ndarray:
+        """(3,) the 1-sigma of what is left of the scale once corrected: the fit combined with the
+        prior, p sigma / sqrt(p^2 + sigma^2) (the prior's p where the fit is undetermined)."""
+        p2, s2 = SCALE_PRIOR_SIGMA**2, self.sigma**2
+        return np.where(np.isfinite(s2), np.sqrt(p2 * s2 / (p2 + np.where(np.isfinite(s2), s2, 0.0))), SCALE_PRIOR_SIGMA)
+
 
 SCALE_MIN_ROTATION_RAD = np.radians(1.0)  # pairs turning less say more about the bias than the scale
 SCALE_MAX = 0.03  # a consumer MEMS gyro's scale error is ~0.5 %; beyond 3 % the fit is not believed
 SCALE_MAX_SIGMA = 1e-3  # across the camera's optical axis; about it, SCALE_PRIOR_SIGMA
 SCALE_PRIOR_SIGMA = FilterConfig.flow_scale_error  # a consumer MEMS gyro's scale-factor spread (0.5 %)
+# The scale error the filter then allows for on an axis whose scale gyro_scale_from_flow removed: the
+# combination's sigma, but never below this (the flow's own errors in fast turns grow with the turn
+# too). With the prior's 0.5 % kept there the flow weighed no more than the gyro in the survey's turns
+# (2-3 deg a pair: the gyro's vibration noise and 0.5 % of the turn are about equal), and the residual
+# scale of the corrected gyro went into the heading: on drag_wind 11 (-0.48 % found, -0.48 % true)
+# 0.3 deg of yaw by the end. Summed over 32 simulated flights fused 6.55 -> 6.37 deg (0.1 % on every
+# axis, applied or not: the same sum, smoothed 5.35).
+SCALE_RESIDUAL_FLOOR = 1e-3
 
 
 def gyro_scale_from_flow(t_ns: np.ndarray, gyro: np.ndarray, bias: np.ndarray, flow: dict | None) -> GyroScale | None:
@@ -531,8 +546,11 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
         gs = gyro_scale_from_flow(t_ns, gyro, init.bias, flow)
         gyro_f = gyro
         if gs is not None and gs.applied.any():
-            # The flow-informed filters see the gyro with its scale error removed.
+            # The flow-informed filters see the gyro with its scale error removed, and allow for what
+            # is left of it on those axes only (SCALE_RESIDUAL_FLOOR).
             gyro_f = gyro / (1.0 + np.where(gs.applied, gs.scale, 0.0))
+            cfg = dataclasses.replace(cfg, flow_scale_error_axes=tuple(float(v) for v in np.where(
+                gs.applied, np.maximum(gs.residual_sigma, SCALE_RESIDUAL_FLOOR), cfg.flow_scale_error)))
         # Offline, the forward filter starts from the accelerometer bias the flight's first turns found
         # and the camera's vertical at its ends gives (re-levelled with it): its prior twice their
         # covariance, as those data are used again.

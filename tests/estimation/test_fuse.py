@@ -303,6 +303,37 @@ def test_a_yaw_scale_from_few_fast_pairs_is_applied_about_the_optical_axis():
     assert not down.applied[:2].any()  # across the optical axis the bound stays
 
 
+def test_a_measured_yaw_scale_lets_the_flow_keep_the_heading_through_the_turns():
+    """A gyro left with 0.1 % of yaw scale and vibration in motion, accurate flow: with the 0.5 %
+    prior allowed for in every pair (flow_scale_error) the flow weighs no more than the gyro in the
+    survey's turns and the scale goes into the heading; where the scale is known to 0.1 %
+    (flow_scale_error_axes, as estimate_all sets it once gyro_scale_from_flow removed it) the flow
+    keeps the heading. The residual scale sigma is the fit combined with the prior."""
+    from pipeline.estimation.fuse import SCALE_PRIOR_SIGMA, GyroScale, filter_setup
+    from pipeline.so3 import quat_from_matrix
+
+    t, gyro, accel, R_true = _survey_imu(np.zeros(3), np.array([0.0, 0.0, 0.001]))
+    flow = _survey_flow(t, R_true, 0.003, seed=3)
+    # Motor vibration between the still start (15 s) and the still end (10 s): broadband, 1e-3
+    # rad/s/sqrt(Hz), which filter_setup measures as the white noise in motion.
+    moving = (t > t[0] + 15e9) & (t < t[-1] - 10e9)
+    gyro = gyro + np.where(moving[:, None], np.random.default_rng(4).normal(0, 1e-3 * np.sqrt(200.0), gyro.shape), 0.0)
+    su = filter_setup(t, gyro, accel, GyroNoise(2e-4, 1e-5), quat_from_matrix(R_true[0]))
+    assert su.noise.white_moving > 5e-4
+
+    def heading_rmse_deg(cfg):
+        res = run_filter(t, gyro, accel, su.init.R0, su.init.bias, su.P0, su.noise, cfg, flow, su.still)
+        E = np.einsum("nij,nkj->nik", res.R, R_true)  # R_est R_true^T: the error in the world frame
+        return float(np.sqrt(np.mean(np.degrees(np.arctan2(E[:, 1, 0] - E[:, 0, 1], E[:, 0, 0] + E[:, 1, 1])) ** 2)))
+
+    prior = heading_rmse_deg(FilterConfig(use_flow=True))
+    known = heading_rmse_deg(FilterConfig(use_flow=True, flow_scale_error_axes=(0.005, 0.005, 0.001)))
+    print(prior, known)  # 0.140 / 0.069 deg; 0.055 without any scale error
+    assert known < 0.6 * prior
+    gs = GyroScale(np.zeros(3), np.array([np.inf, SCALE_PRIOR_SIGMA, 1e-4]), 100, np.array([False, True, True]))
+    np.testing.assert_allclose(gs.residual_sigma, [SCALE_PRIOR_SIGMA, SCALE_PRIOR_SIGMA / np.sqrt(2), 1e-4 / np.sqrt(1.0004)])
+
+
 def test_the_camera_tilt_update_leaves_the_accelerometer_bias_alone():
     """A Schmidt update: the estimated block's covariance is the Kalman update's, the considered
     block (the accelerometer bias) and its estimate are untouched."""
