@@ -615,7 +615,9 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
         if gs is not None:
             info["fused"]["gyro_scale_from_flow"] = {
                 "scale": [round(float(v), 6) for v in gs.scale], "sigma": [round(float(v), 6) for v in gs.sigma],
-                "pairs": gs.pairs, "applied": [bool(v) for v in gs.applied]}
+                "pairs": gs.pairs, "applied": [bool(v) for v in gs.applied],
+                # The scale error each flow pair's covariance then allows for, per axis.
+                "allowed_in_flow": [round(float(v), 6) for v in (cfg.flow_scale_error_axes or (cfg.flow_scale_error,) * 3)]}
         R_end, b_end, P_end, source = final_prior(t_ns, gyro_f, accel, res, noise, su.segs)
         ba_end, P_ba_end = None, None
         if source == "motionless end" and ba0 is not None:
