@@ -171,12 +171,12 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
             cols[f"cov_{a_}{b_}"] = res.cov[:, i, j]
     cols |= {"tracks": res.tracks, "inliers": res.inliers, "residual_px": res.residual_px,
              "method": res.method, "ok": res.ok,
-             "axial_ok": res.axial_ok if res.axial_ok is not None else np.zeros(res.ok.size, bool), "reason": res.reason,
+             "axial_ok": res.axial_ok, "reason": res.reason,
              "gyro_disagreement_deg": res.gyro_disagreement_deg, "flattened": res.flattened}
 
     summary = {
         "pairs": int(res.ok.size), "ok": int(res.ok.sum()),
-        "axial_ok": 0 if res.axial_ok is None else int(res.axial_ok.sum()),  # zooming: about the optical axis only
+        "axial_ok": int(res.axial_ok.sum()),  # zooming: about the optical axis only
         "keyframes": int(res.keyframes["ok"].size),
         "keyframe_rotations_ok": int(res.keyframes["ok"].sum()), "ground_normals_ok": int(res.keyframes["up_ok"].sum()),
         "time_offset_s": res.time_offset_s, "time_offset_source": res.time_offset_source,

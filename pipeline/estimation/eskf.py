@@ -186,6 +186,12 @@ class FilterConfig:
     # (fuse.BURST_S_PER_WIDENING).
     accel_burst_s: float = 0.0
 
+    @property
+    def flow_scale_errors(self) -> tuple[float, float, float]:
+        """The scale error each flow pair allows for per body axis: flow_scale_error_axes, or
+        flow_scale_error on every axis."""
+        return self.flow_scale_error_axes if self.flow_scale_error_axes is not None else (self.flow_scale_error,) * 3
+
 
 @numba.njit(cache=True)
 def _log(R):
@@ -1085,9 +1091,7 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         bool(config.use_accel), bool(config.use_flow and len(order) > 0), float(config.accel_noise_rad),
         float(config.accel_gate_g), float(config.accel_gate_rate), float(config.flow_gate),
         max(int(round(config.accel_window_s / max(np.median(np.diff(t_ns)) * 1e-9, 1e-6))), 1),
-        np.asarray(config.flow_scale_error_axes if config.flow_scale_error_axes is not None
-                   else (config.flow_scale_error,) * 3, dtype=np.float64), float(config.flow_floor_rad),
-        int(config.recover_after),
+        np.asarray(config.flow_scale_errors, dtype=np.float64), float(config.flow_floor_rad), int(config.recover_after),
         float(config.recover_bias_rad_s), np.ascontiguousarray(still, dtype=np.int64), float(noise.white**2),
         float(config.accel_tilt_floor_rad**2) if config.use_accel else 0.0, bool(config.adaptive_noise),
         float(config.adapt_weight_accel), float(config.adapt_weight_flow), float(config.accel_gate),

@@ -235,9 +235,8 @@ class GyroScale:
     @property
     def residual_sigma(self) -> np.ndarray:
         """(3,) the 1-sigma of what is left of the scale once corrected: the fit combined with the
-        prior, p sigma / sqrt(p^2 + sigma^2) (the prior's p where the fit is undetermined)."""
-        p2, s2 = SCALE_PRIOR_SIGMA**2, self.sigma**2
-        return np.where(np.isfinite(s2), np.sqrt(p2 * s2 / (p2 + np.where(np.isfinite(s2), s2, 0.0))), SCALE_PRIOR_SIGMA)
+        prior by their information, (1/p^2 + 1/sigma^2)^-1/2 (the prior's p where the fit is undetermined)."""
+        return 1.0 / np.sqrt(1.0 / SCALE_PRIOR_SIGMA**2 + 1.0 / self.sigma**2)  # information added; 1/inf = 0
 
 
 SCALE_MIN_ROTATION_RAD = np.radians(1.0)  # pairs turning less say more about the bias than the scale
@@ -617,7 +616,7 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                 "scale": [round(float(v), 6) for v in gs.scale], "sigma": [round(float(v), 6) for v in gs.sigma],
                 "pairs": gs.pairs, "applied": [bool(v) for v in gs.applied],
                 # The scale error each flow pair's covariance then allows for, per axis.
-                "allowed_in_flow": [round(float(v), 6) for v in (cfg.flow_scale_error_axes or (cfg.flow_scale_error,) * 3)]}
+                "allowed_in_flow": [round(float(v), 6) for v in cfg.flow_scale_errors]}
         R_end, b_end, P_end, source = final_prior(t_ns, gyro_f, accel, res, noise, su.segs)
         ba_end, P_ba_end = None, None
         if source == "motionless end" and ba0 is not None:

@@ -117,6 +117,9 @@ class FlowResult:
     time_offset_sigma_s: float
     time_offset_source: str
     gyro_disagreement_deg: np.ndarray
+    # Pairs not ok as a whole whose rotation about the optical axis is (zooming beyond max_zoom): their
+    # covariance across the axis is wide. The filter takes them with the ok ones.
+    axial_ok: np.ndarray
     # Keyframe measurements (columns of keyframes.parquet: t0_ns, t1_ns, rotvec, cov, ok, reason, and
     # up, up_cov, up_ok, up_reason: world up in the body frame at t1 from the ground's normal).
     keyframes: dict | None = None
@@ -125,9 +128,6 @@ class FlowResult:
     # the flight from the flow stage; one per span when each span measured its own).
     flattened: np.ndarray | None = None
     vignetting: list | None = None
-    # Pairs not ok as a whole whose rotation about the optical axis is (zooming beyond max_zoom): their
-    # covariance across the axis is wide. The filter takes them with the ok ones.
-    axial_ok: np.ndarray | None = None
 
 
 def _predictor(model: CameraModel, R_c0c1: np.ndarray, u: np.ndarray | None = None,
@@ -508,8 +508,8 @@ def finish_flow(rows: list[tuple[int, int, object]], model: CameraModel, gyro: G
     flattened = np.array([len(r) > 4 and r[4] is not None for r in rows], dtype=bool)
     spans = {tuple(np.round(r[4], 6)) for r in rows if len(r) > 4 and r[4] is not None}
     return FlowResult(t0, t1, rotvec, cov, tracks, inliers, resid, method, ok, reason, float(offset), float(est),
-                      float(est_sigma), source, disagreement, keyframes, flattened=flattened,
-                      vignetting=[[float(c) for c in v] for v in sorted(spans)], axial_ok=axial_ok)
+                      float(est_sigma), source, disagreement, axial_ok, keyframes, flattened=flattened,
+                      vignetting=[[float(c) for c in v] for v in sorted(spans)])
 
 
 def gyro_disagreement_deg(gyro: GyroAttitude | None, t0: np.ndarray, t1: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
