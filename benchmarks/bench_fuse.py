@@ -61,23 +61,34 @@ def main() -> None:
             run_filter(T, G, A, np.eye(3), np.zeros(3), P0, noise, cfg, flow)
             best = max(best, T.size / (time.perf_counter() - t0))
         print(f"  {name:30s} {best / 1e6:6.2f} M samples/s")
-    from pipeline.estimation.smoother import combine_two_filters, run_backward
+    import os
+
+    from pipeline.calib.static_segments import static_segments
+    from pipeline.estimation.fuse import motionless_end_prior
+    from pipeline.estimation.smoother import combine_two_filters, run_forward_backward
 
     cfg = FilterConfig()
-    best = marginal = 0.0
-    for i in range(6):  # the first call also loads the compiled combination helpers: not counted
-        t0 = time.perf_counter()
-        fwd = run_filter(T, G, A, np.eye(3), np.zeros(3), P0, noise, cfg, flow)
-        t1 = time.perf_counter()
-        bwd = run_backward(T, G, A, fwd.R[-1], fwd.bias[-1], P0, noise, cfg, flow)
-        combine_two_filters(fwd, bwd, cfg.accel_tilt_floor_rad)
-        t2 = time.perf_counter()
-        if i:
-            best = max(best, T.size / (t2 - t0))
-            marginal = max(marginal, T.size / (t2 - t1))
-    print(f"  {'fused_smoothed (fwd+bwd+comb.)':30s} {best / 1e6:6.2f} M samples/s")
-    # In estimate_all the forward pass is `fused` itself: what the smoothed estimate adds to it.
-    print(f"  {'  of which after fused (bwd+comb.)':30s} {marginal / 1e6:6.2f} M samples/s")
+    # As estimate_all runs it: the backward pass from the motionless end's own prior, both passes at
+    # once on two threads where two cores are usable, then the combination.
+    end = motionless_end_prior(T, G, A, np.eye(3), noise, static_segments(T, G, A, min_duration_s=2.0))
+    forward = {"t_ns": T, "gyro": G, "accel": A, "R0": np.eye(3), "b0": np.zeros(3), "P0": P0, "noise": noise,
+               "config": cfg, "flow": flow}
+    backward = forward | {"R_end": end[0], "b_end": end[1], "P_end": end[2]}
+    for key in ("R0", "b0", "P0"):
+        del backward[key]
+    cores = os.sched_getaffinity(0)
+    for label, pin in (("fused_smoothed (fwd|bwd+comb.)", None), ("  the same on one core", {min(cores)})):
+        if pin:
+            os.sched_setaffinity(0, pin)
+        best = 0.0
+        for i in range(6):  # the first call also loads the compiled combination helpers: not counted
+            t0 = time.perf_counter()
+            fwd, bwd = run_forward_backward(forward, backward)
+            combine_two_filters(fwd, bwd, cfg.accel_tilt_floor_rad)
+            if i:
+                best = max(best, T.size / (time.perf_counter() - t0))
+        print(f"  {label:30s} {best / 1e6:6.2f} M samples/s")
+    os.sched_setaffinity(0, cores)
     try:  # the peers' own calls, without our wrappers' heading alignment: the references
         from vqf import VQF, offlineVQF
 

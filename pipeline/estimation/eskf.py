@@ -714,7 +714,7 @@ def _apply_waiting(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, p
     return last_cam
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)  # nogil: the smoother runs its two passes on two threads
 def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1, flow_r, flow_cov, flow_ok,
          use_accel, use_flow, accel_sigma, accel_gate_g, accel_gate_rate, flow_gate, accel_every,
          flow_scale_error, flow_floor, recover_after, recover_bias, still, q_white, tilt_floor2,

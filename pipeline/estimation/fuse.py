@@ -13,7 +13,7 @@ from pipeline.calib.vibration import gyro_white_in_motion
 from pipeline.constants import GRAVITY
 from pipeline.estimation.ahrs import AhrsConfig, run_ahrs
 from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, run_filter
-from pipeline.estimation.smoother import combine_two_filters, run_backward
+from pipeline.estimation.smoother import combine_two_filters, run_backward, run_forward_backward
 from pipeline.so3 import scipy_rotation, integrate_gyro, interpolate_quaternions, quat_from_matrix, quat_to_matrix, shortest_arc, skew
 
 
@@ -130,36 +130,61 @@ def initialise(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, truth_q0: 
     return Initial(R0, bias, static_s, heading, notes, rate, rate_sigma)
 
 
+def _end_covariance(R_end: np.ndarray, tilt_var: float, yaw_var: float, bias_P: np.ndarray) -> np.ndarray:
+    """The (6, 6) prior of a backward pass: tilt_var about world x and y, yaw_var about world up
+    (into body axes), bias_P for the gyro bias."""
+    P = np.zeros((6, 6))
+    P[0:3, 0:3] = R_end.T @ np.diag([tilt_var, tilt_var, yaw_var]) @ R_end  # world -> body
+    P[3:6, 3:6] = bias_P
+    return P
+
+
+END_HEADING_SD_RAD = np.radians(10.0)  # a backward prior's heading widening (final_prior)
+
+
+def motionless_end_prior(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R_near: np.ndarray,
+                         noise: GyroNoise, segs, accel_bias: np.ndarray | None = None,
+                         yaw_var: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The backward filter's prior at the last sample from a motionless end (None without one): the
+    gyro's mean there for its bias, the specific force's (less ``accel_bias``) for roll and pitch,
+    the heading of ``R_near`` (tilted onto the measured vertical) with ``yaw_var`` plus
+    END_HEADING_SD_RAD^2 about world up. Nothing here comes from the forward pass but the heading,
+    which the combination takes from the forward anyway (run_forward_backward turns a pass begun
+    from another heading onto it)."""
+    if not (segs and segs[-1].stop >= t_ns.size):
+        return None
+    sl = slice(segs[-1].start, segs[-1].stop)
+    b_end = gyro[sl].mean(axis=0)
+    up_b = accel[sl].mean(axis=0) - (0.0 if accel_bias is None else accel_bias)
+    up_b /= np.linalg.norm(up_b)
+    tilt = shortest_arc(up_b, R_near.T @ np.array([0.0, 0.0, 1.0]))  # in body axes
+    R_end = R_near @ tilt.T
+    P = _end_covariance(R_end, np.radians(1.0) ** 2, yaw_var + END_HEADING_SD_RAD**2,
+                        np.eye(3) * max(noise.bias_instability, 1e-4) ** 2)
+    return R_end, b_end, P
+
+
 def final_prior(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, fwd: FilterOutput,
                 noise: GyroNoise, segs, accel_bias: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
     """The backward filter's prior at the last sample. Bias, roll and pitch from a motionless end where
-    the flight has one (information the forward pass never had), else from the forward pass widened
-    (tilt +2 deg; bias 0.5 deg/s, a consumer gyro's turn-on spread, so that the backward pass learns it
-    afresh and its errors stay independent of the forward's). Heading: the forward's, widened by 10 deg
-    about world up; no sensor here measures yaw, so the combination takes no heading from the backward
-    pass (combine_two_filters). A wider heading prior makes the EKF's linearisation invent heading
-    information (30 deg: backward heading errors of 30-40 deg with a 12-deg sigma on the demo).
-    ``accel_bias`` [m/s^2, body] is taken from the motionless end's specific force before levelling."""
-    R_end, b_end = fwd.R[-1].copy(), fwd.bias[-1].copy()
+    the flight has one (information the forward pass never had: motionless_end_prior), else from the
+    forward pass widened (tilt +2 deg; bias 0.5 deg/s, a consumer gyro's turn-on spread, so that the
+    backward pass learns it afresh and its errors stay independent of the forward's). Heading: the
+    forward's, widened by 10 deg about world up; no sensor here measures yaw, so the combination
+    takes no heading from the backward pass (combine_two_filters). A wider heading prior makes the
+    EKF's linearisation invent heading information (30 deg: backward heading errors of 30-40 deg
+    with a 12-deg sigma on the demo). ``accel_bias`` [m/s^2, body] is taken from the motionless
+    end's specific force before levelling."""
+    R_f = fwd.R[-1].copy()
+    up = np.array([0.0, 0.0, 1.0])
+    yaw_var = float(up @ R_f @ fwd.covariance(-1)[0:3, 0:3] @ R_f.T @ up)
+    end = motionless_end_prior(t_ns, gyro, accel, R_f, noise, segs, accel_bias, yaw_var)
+    if end is not None:
+        return (*end, "motionless end")
     tilt_var = fwd.covariance(-1)[0:2, 0:2].diagonal().max() + np.radians(2.0) ** 2
     bias_P = fwd.covariance(-1)[3:6, 3:6] + np.eye(3) * max(noise.bias_instability, np.radians(0.5)) ** 2
-    source = "forward pass (no motionless end)"
-    if segs and segs[-1].stop >= t_ns.size:
-        sl = slice(segs[-1].start, segs[-1].stop)
-        b_end = gyro[sl].mean(axis=0)
-        up_b = accel[sl].mean(axis=0) - (0.0 if accel_bias is None else accel_bias)
-        up_b /= np.linalg.norm(up_b)
-        # Tilt the forward's final attitude onto the measured gravity, keeping its heading.
-        tilt = shortest_arc(up_b, R_end.T @ np.array([0.0, 0.0, 1.0]))  # in body axes
-        R_end = R_end @ tilt.T
-        tilt_var = np.radians(1.0) ** 2
-        bias_P = np.eye(3) * max(noise.bias_instability, 1e-4) ** 2
-        source = "motionless end"
-    P = np.zeros((6, 6))
-    yaw_var = float(np.array([0.0, 0.0, 1.0]) @ R_end @ fwd.covariance(-1)[0:3, 0:3] @ R_end.T @ np.array([0.0, 0.0, 1.0]))
-    P[0:3, 0:3] = R_end.T @ np.diag([tilt_var, tilt_var, yaw_var + np.radians(10.0) ** 2]) @ R_end  # world -> body
-    P[3:6, 3:6] = bias_P
-    return R_end, b_end, P, source
+    P = _end_covariance(R_f, tilt_var, yaw_var + END_HEADING_SD_RAD**2, bias_P)
+    return R_f, fwd.bias[-1].copy(), P, "forward pass (no motionless end)"
 
 
 @dataclass
@@ -578,8 +603,20 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
             # its 60-240 s never know the bias well enough to be used, and where it was misled the
             # camera's estimate says so.
             cfg = dataclasses.replace(cfg, accel_burst_s=BURST_S_PER_WIDENING * (widened - 1.0))
-        res = run_filter(t_ns, gyro_f, accel, R0_f, init.bias, P0, noise, cfg, flow, still, accel_bias0=ba0,
-                         accel_bias_cov0=P_ba0)
+        # A motionless end gives the backward pass a prior of its own (tilt from gravity less the bias
+        # the start found, gyro bias at rest; any heading, turned onto the forward's afterwards): then
+        # the two passes run at once (run_forward_backward). Else it starts from the forward's end.
+        end = motionless_end_prior(t_ns, gyro_f, accel, quat_to_matrix(q_imu[-1]), noise, su.segs, ba0)
+
+        def passes(cfg: FilterConfig) -> tuple[FilterOutput, FilterOutput | None]:
+            args = {"t_ns": t_ns, "gyro": gyro_f, "accel": accel, "noise": noise, "config": cfg, "flow": flow,
+                    "still": still, "accel_bias0": ba0, "accel_bias_cov0": P_ba0}
+            forward = args | {"R0": R0_f, "b0": init.bias, "P0": P0}
+            if end is None:
+                return run_filter(**forward), None
+            return run_forward_backward(forward, args | {"R_end": end[0], "b_end": end[1], "P_end": end[2]})
+
+        res, bwd = passes(cfg)
         rho = gravity_residual_correlation(t_ns, accel, res, still, GRAVITY_CORRELATION_LAG_S)
         burst_from = "widening" if cfg.accel_burst_s > 0 else None
         if rho is not None and BURST_S_PER_RHO * (rho - GRAVITY_WHITE_RHO) > cfg.accel_burst_s:
@@ -588,8 +625,7 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
             # correlation time (FilterConfig.accel_burst_s), the backward pass as well.
             cfg = dataclasses.replace(cfg, accel_burst_s=BURST_S_PER_RHO * (rho - GRAVITY_WHITE_RHO))
             burst_from = "correlation"
-            res = run_filter(t_ns, gyro_f, accel, R0_f, init.bias, P0, noise, cfg, flow, still, accel_bias0=ba0,
-                             accel_bias_cov0=P_ba0)
+            res, bwd = passes(cfg)
         out["fused"] = _entry(res)
         info["fused_updates"] = res.updates  # per sample, bit flags (FilterOutput.updates); not JSON
         info["fused"] = {"flow_used": res.flow_used, "flow_rejected": res.flow_rejected, "accel_used": res.accel_used,
@@ -617,23 +653,16 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                 "pairs": gs.pairs, "applied": [bool(v) for v in gs.applied],
                 # The scale error each flow pair's covariance then allows for, per axis.
                 "allowed_in_flow": [round(float(v), 6) for v in cfg.flow_scale_errors]}
-        R_end, b_end, P_end, source = final_prior(t_ns, gyro_f, accel, res, noise, su.segs)
-        ba_end, P_ba_end = None, None
-        if source == "motionless end" and ba0 is not None:
-            # A still end takes the bias for tilt as the start does. The backward pass starts from the
-            # forward's final estimate (the whole flight's), twice its covariance, the end re-levelled
-            # with it: the passes then share that estimate, which the combination's six states leave out.
-            # (Its own first 60-120 s from the end instead, as the forward's start: fused_smoothed
-            # above fused on a figure-eight, whose accelerations misled that short span.)
-            ba_end, P_ba_end = res.accel_bias[-1].copy(), 2.0 * res.P_last[6:9, 6:9]
-            R_end, b_end, P_end, source = final_prior(t_ns, gyro_f, accel, res, noise, su.segs, ba_end)
-        bwd = run_backward(t_ns, gyro_f, accel, R_end, b_end, P_end, noise, cfg, flow, still, accel_bias0=ba_end,
-                           accel_bias_cov0=P_ba_end)
+        source, ba_end = "motionless end", ba0
+        if bwd is None:
+            R_end, b_end, P_end, source = final_prior(t_ns, gyro_f, accel, res, noise, su.segs)
+            ba_end = None
+            bwd = run_backward(t_ns, gyro_f, accel, R_end, b_end, P_end, noise, cfg, flow, still)
         out["fused_smoothed"] = _entry(combine_two_filters(res, bwd, cfg.accel_tilt_floor_rad))
         info["fused_smoothed"] = {"backward_prior": source, "flow_used_backward": bwd.flow_used,
                                   "flow_rejected_backward": bwd.flow_rejected, "accel_used_backward": bwd.accel_used,
                                   "zero_rate_used_backward": bwd.zero_rate_used,
-                                  # The backward pass's accelerometer bias at the end (the forward's), or None.
+                                  # The backward pass's accelerometer bias prior (the start's, ba0), or None.
                                   "backward_accel_bias_m_s2": None if ba_end is None else
                                   [round(float(v), 4) for v in ba_end]}
     out["imu_only"] = out["imu_only"] + (None,)

@@ -24,6 +24,7 @@ is -R01 n: covariance R01 C R01^T.
 
 from __future__ import annotations
 
+import dataclasses
 from concurrent.futures import ThreadPoolExecutor
 
 import numba
@@ -108,6 +109,36 @@ def run_backward(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R_end: n
                         camera_tilt_rejected=res.camera_tilt_rejected,
                         updates=None if res.updates is None else res.updates[::-1].copy(), P_at=P_at,
                         accel_bias=None if res.accel_bias is None else res.accel_bias[::-1], P_last=res.P_last)
+
+
+def align_heading(R_b: np.ndarray, R_ref: np.ndarray, k: int = -1) -> np.ndarray:
+    """R_b (n, 3, 3) turned about world up so that its sample k has the heading of R_ref: Rz R_b, Rz
+    the rotation about z closest to R_ref R_b[k]^T. The filter is (up to its per-axis tilt floor)
+    the same under such a turn: nothing it measures (body rates, flow pairs, the vertical) knows
+    the heading, so a pass begun from another heading is the same pass turned."""
+    M = R_ref @ R_b[k].T
+    yaw = np.arctan2(M[1, 0] - M[0, 1], M[0, 0] + M[1, 1])
+    c, s = np.cos(yaw), np.sin(yaw)
+    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    n = R_b.shape[0]
+    # One (3, 3) x (3, 3n) product: numpy's batched matmul dispatches per matrix (~10x slower).
+    return np.ascontiguousarray((Rz @ np.transpose(R_b, (1, 0, 2)).reshape(3, 3 * n)).reshape(3, n, 3).transpose(1, 0, 2))
+
+
+def run_forward_backward(forward: dict, backward: dict) -> tuple[FilterOutput, FilterOutput]:
+    """A forward pass (run_filter's arguments in ``forward``) and a backward pass (run_backward's in
+    ``backward``) whose prior does not depend on the forward's result (a motionless end's: tilt from
+    gravity, bias from the gyro at rest), at once on two threads where two cores are usable (the
+    filter's kernel releases the GIL); the backward's heading is then turned onto the forward's at
+    the last sample (align_heading), since the backward prior's heading was arbitrary."""
+    n = np.asarray(forward["t_ns"]).size
+    if usable_cpus() > 1 and n >= PARALLEL_MIN_SAMPLES:
+        with ThreadPoolExecutor(2) as pool:
+            jobs = pool.submit(run_filter, **forward), pool.submit(run_backward, **backward)
+            fwd, bwd = (job.result() for job in jobs)
+    else:
+        fwd, bwd = run_filter(**forward), run_backward(**backward)
+    return fwd, dataclasses.replace(bwd, R=align_heading(bwd.R, fwd.R[-1]))
 
 
 @numba.njit(cache=True)

@@ -233,3 +233,35 @@ def test_a_slow_pitch_over_with_thrust_along_body_z_is_kept_out_of_the_gravity_u
     # Measured: 0.65 deg without the long baseline, 0.38 deg with it (394 and 353 gravity updates).
     assert worst[30] < 0.45 and worst[30] < 0.6 * worst[0], worst
     assert used[30] < used[0] - 25, used
+
+
+def test_a_backward_pass_begun_from_another_heading_is_the_same_pass_turned():
+    """run_forward_backward starts the backward pass from the motionless end's prior with any heading
+    and turns it onto the forward's: the result is the pass begun from the forward's heading (to the
+    per-axis tilt floor), on two threads as on one."""
+    t, gyro, accel, R, flow = _record(300.0)  # 60 000 samples: above PARALLEL_MIN_SAMPLES
+    P0 = np.diag([np.radians(1.0) ** 2] * 3 + [0.02**2] * 3)
+    cfg = FilterConfig()
+    common = {"t_ns": t, "gyro": gyro, "accel": accel, "noise": NOISE, "config": cfg, "flow": flow}
+    forward = common | {"R0": R[0].as_matrix(), "b0": np.zeros(3), "P0": P0}
+    turned = Rotation.from_euler("z", 100.0, degrees=True) * R[-1]  # 100 deg off the truth's heading
+    backward = common | {"R_end": turned.as_matrix(), "b_end": np.zeros(3), "P_end": P0}
+    fwd, bwd = smoother.run_forward_backward(forward, backward)
+    ref = run_backward(**(common | {"R_end": R[-1].as_matrix(), "b_end": np.zeros(3), "P_end": P0}))
+    np.testing.assert_allclose(fwd.R, run_filter(**forward).R, atol=1e-12)
+    # The heading the forward ends with (not the truth's) is what the turn takes.
+    assert np.degrees(np.max(np.abs((Rotation.from_matrix(fwd.R[-1]).inv() * Rotation.from_matrix(bwd.R[-1])
+                                     ).as_rotvec()))) < 0.5
+    off = (Rotation.from_matrix(ref.R) * Rotation.from_matrix(bwd.R).inv()).as_rotvec()
+    # The same pass up to one turn about world up (the two priors' heading difference after the turn),
+    # but for the tilt floor, which is per world axis (0.007 deg here; the passes err by ~0.1 deg).
+    assert np.degrees(np.abs(off[:, :2]).max()) < 0.02
+    assert np.degrees(np.ptp(off[:, 2])) < 0.02
+    np.testing.assert_allclose(bwd.bias, ref.bias, atol=1e-6)  # rad/s; the bias is ~0.02
+    one = smoother.usable_cpus
+    try:
+        smoother.usable_cpus = lambda: 1
+        _, seq = smoother.run_forward_backward(forward, backward)
+    finally:
+        smoother.usable_cpus = one
+    np.testing.assert_array_equal(seq.R, bwd.R)
