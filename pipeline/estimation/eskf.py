@@ -721,9 +721,10 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
          adapt_on, adapt_w_accel, adapt_w_flow, accel_gate, accel_change_gate, adapt_cap, n_long, change_gate_long,
          long_span_s,
          cam_t, cam_up, cam_cov, cam_floor2, cam_gate, cam_hold_ns, tilt_rate_gate, cam_n_est, burst_decay,
-         Rs, bs, Ps, bas):
-    """``Rs`` (n, 3, 3), ``bs`` (n, 3), ``Ps`` (n, 6, 6), ``bas`` (n, 3): the outputs, allocated by the
-    caller (run_filter) and every row written here. Ps holds the (attitude, gyro bias) block of the
+         Rs, bs, Ps, bas, cam_rej):
+    """``Rs`` (n, 3, 3), ``bs`` (n, 3), ``Ps`` (n, 6, 6), ``bas`` (n, 3), ``cam_rej`` (camera events,
+    bool: the ones the gate refused): the outputs, allocated by the caller (run_filter) and every row
+    written here. Ps holds the (attitude, gyro bias) block of the
     covariance (the accelerometer bias is a nuisance state) once per epoch: it changes only where
     _flush or an update runs, and sample k's is Ps[P_at[k]]; its pages beyond the epochs are never
     touched."""
@@ -812,6 +813,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
     while ci < mc and cam_t[ci] < t_ns[0]:
         ci += 1
     pend_cam = False
+    pend_ci = 0  # the waiting camera event's index
     cam_f = np.zeros(3)
     cam_C = np.zeros((3, 3))
     R_pend_cam = np.eye(3)
@@ -891,10 +893,13 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
                             rejected_run = 0
                 pre_on = False
                 j += 1
+                rej_before = counts[3]
                 last_cam = _apply_waiting(
                     R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend, pend_cam, cam_f, cam_C,
                     R_pend_cam, pend_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate, adapt_cap,
                     cam_floor2, cam_gate, cam_n_est, counts, updates, k + 1, t_evt, last_cam, GM3, GV3, GC9, GK9)
+                if pend_cam and counts[3] > rej_before:
+                    cam_rej[pend_ci] = True
                 pend_acc = pend_zr = pend_cam = False
             else:
                 R_clone[:, :] = R
@@ -990,15 +995,19 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
             _mm3(cJr, cdR, cam_C)
             R_pend_cam[:, :] = R
             pend_cam = True
+            pend_ci = ci
             ci += 1
         if (not pre_on and (pend_acc or pend_zr or pend_cam)) or ep[2] >= EPOCH_STEPS:
             _flush(P, R, R_e0, EB, ep, q_bias, q_abias, pre_on, J, Sig, S, L)
             dirty = True
         if not pre_on and (pend_acc or pend_zr or pend_cam):
+            rej_before = counts[3]
             last_cam = _apply_waiting(
                 R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend, pend_cam, cam_f, cam_C, R_pend_cam,
                 pend_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate, adapt_cap, cam_floor2,
                 cam_gate, cam_n_est, counts, updates, k + 1, tb, last_cam, GM3, GV3, GC9, GK9)
+            if pend_cam and counts[3] > rej_before:
+                cam_rej[pend_ci] = True
             pend_acc = pend_zr = pend_cam = False
         for r in range(3):
             for c in range(3):
@@ -1040,6 +1049,8 @@ class FilterOutput:
     P_at: np.ndarray | None = None
     # The whole state's (9, 9) covariance at the end (attitude, gyro bias, accelerometer bias).
     P_last: np.ndarray | None = None
+    # The times of the camera tilt measurements the gate refused [ns, this pass's clock].
+    camera_rejected_t_ns: np.ndarray | None = None
 
     def covariance(self, k: int) -> np.ndarray:
         """The (6, 6) covariance of sample k."""
@@ -1070,6 +1081,7 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
     cam = camera_tilt_events(flow) if config.use_camera_tilt else None
     if cam is None:
         cam = (np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+    cam_rej = np.zeros(cam[0].size, np.bool_)
     # The angle noise of each step (the one ending at sample k): N at rest, N in motion elsewhere.
     q_step = np.full(t_ns.size, float(noise.white**2))
     q_step[~np.asarray(still, bool)] = float(noise.white_moving**2)
@@ -1105,9 +1117,10 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         # numpy's np.empty, not numba's: numpy asks for transparent huge pages on large arrays, and the
         # covariance stack's first touch cost 5000 page faults (~12 ms, a tenth of the filter's time
         # on 30 min) in numba's allocation. np.empty, not zeros: every row used is written.
-        np.empty((t_ns.size, 3, 3)), np.empty((t_ns.size, 3)), np.empty((t_ns.size, 6, 6)), np.empty((t_ns.size, 3)))
+        np.empty((t_ns.size, 3, 3)), np.empty((t_ns.size, 3)), np.empty((t_ns.size, 6, 6)), np.empty((t_ns.size, 3)),
+        cam_rej)
     return FilterOutput(Rs, bs, Ps, int(fu), int(fr), int(au), int(zu), float(sa), float(sf), float(ma), float(mf),
-                        int(cu), int(cr), upd, bas, P_at, P_last)
+                        int(cu), int(cr), upd, bas, P_at, P_last, cam[0][cam_rej])
 
 
 def camera_tilt_events(flow: dict | None) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:

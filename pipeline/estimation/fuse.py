@@ -13,7 +13,7 @@ from pipeline.calib.vibration import gyro_white_in_motion
 from pipeline.constants import GRAVITY
 from pipeline.estimation.ahrs import AhrsConfig, run_ahrs
 from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, run_filter
-from pipeline.estimation.smoother import combine_two_filters, run_backward, run_forward_backward
+from pipeline.estimation.smoother import align_heading, combine_two_filters, run_backward, run_forward_backward
 from pipeline.so3 import scipy_rotation, integrate_gyro, interpolate_quaternions, quat_from_matrix, quat_to_matrix, shortest_arc, skew
 
 
@@ -518,6 +518,88 @@ def accel_bias_from_camera(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray
     return b, P
 
 
+SPIN_BLOCK_S = 0.5  # the block means accel_bias_from_spin fits [s]
+SPIN_MIN_RATE = np.radians(10.0)  # the rate about world up a block must keep [rad/s]
+SPIN_MAX_HORIZONTAL = 0.5  # [m/s^2] a block's world-horizontal specific force at most (a hover's)
+SPIN_MIN_TURN = np.pi  # what a run of such blocks must turn about world up [rad]
+SPIN_MIN_BLOCKS = 8
+# A turn that leaves the bias looser than this [m/s^2] (0.15 deg of tilt) is not used: what widens it
+# is accelerations that last (gusts in the hover), which alias onto the turn's circle beyond what the
+# lag-one correlation allows for (drag_wind spins: sigma 0.04-0.08, errors 0.12-0.21 m/s^2; calm
+# hovers 0.013-0.015 and errors within 2 sigma).
+SPIN_MAX_SD = 0.025
+
+
+def accel_bias_from_spin(t_ns: np.ndarray, accel: np.ndarray, R: np.ndarray,
+                         still: np.ndarray) -> tuple[np.ndarray, np.ndarray, int] | None:
+    """The accelerometer bias across the vertical (body x, y) [m/s^2] from turns about the vertical
+    in a hover (a yaw spin), its covariance (3, 3; z left unknown) and the blocks used; None without
+    such a turn or where it leaves the bias looser than SPIN_MAX_SD. The indexing principle of strapdown alignment (Titterton & Weston, Strapdown
+    Inertial Navigation Technology, 2nd ed., 2004): the world-horizontal specific force of a
+    near-level body is a + g e + (R b_a)_h, the tilt error e and a hover's mean acceleration a
+    constant over the turn, while the bias turns with the body and draws a circle of radius |b_h|.
+    Least squares of SPIN_BLOCK_S block means on one constant per run of turning blocks and the
+    shared b_x, b_y; ``R`` (n, 3, 3) only has to be right over each run (gyro integration is: a
+    constant tilt error goes into the run's constant, the heading does not matter). Runs: blocks in
+    motion turning faster than SPIN_MIN_RATE about world up with less than SPIN_MAX_HORIZONTAL of
+    horizontal specific force (a turn in forward flight carries its centripetal acceleration, which
+    turns with the body as the bias does), SPIN_MIN_TURN in all. The covariance is the fit's residual
+    variance times (1 + rho) / (1 - rho), rho the residuals' lag-one correlation: accelerations that
+    last over blocks (gusts) are fewer independent looks."""
+    dt = float(np.median(np.diff(t_ns))) * 1e-9
+    m = max(int(round(SPIN_BLOCK_S / dt)), 1)
+    nb = t_ns.size // m
+    if nb < SPIN_MIN_BLOCKS:
+        return None
+    sl = slice(0, nb * m)
+    fw = np.einsum("nij,nj->ni", R[sl], accel[sl]).reshape(nb, m, 3).mean(axis=1)
+    Rm = R[sl].reshape(nb, m, 3, 3).mean(axis=1)
+    moving = ~still[sl].reshape(nb, m).any(axis=1)
+    heading = np.unwrap(np.arctan2(Rm[:, 1, 0], Rm[:, 0, 0]))
+    turn = np.gradient(heading)  # per block
+    ok = moving & (np.abs(turn) > SPIN_MIN_RATE * m * dt) & (np.hypot(fw[:, 0], fw[:, 1]) < SPIN_MAX_HORIZONTAL)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], ok.astype(np.int8), [0]])))
+    runs = [(a, b) for a, b in zip(edges[0::2], edges[1::2])
+            if b - a >= SPIN_MIN_BLOCKS and abs(heading[b - 1] - heading[a]) >= SPIN_MIN_TURN]
+    if not runs:
+        return None
+    rows = np.concatenate([np.arange(a, b) for a, b in runs])
+    A = np.zeros((2 * rows.size, 2 * len(runs) + 2))
+    for r, (a, b) in enumerate(runs):
+        at = np.flatnonzero((rows >= a) & (rows < b))
+        A[2 * at, 2 * r] = 1.0
+        A[2 * at + 1, 2 * r + 1] = 1.0
+    A[0::2, -2:] = Rm[rows, 0, :2]
+    A[1::2, -2:] = Rm[rows, 1, :2]
+    y = fw[rows, :2].reshape(-1)
+    sol, *_ = np.linalg.lstsq(A, y, rcond=None)
+    res = (y - A @ sol).reshape(-1, 2)
+    dof = y.size - A.shape[1]
+    if dof < 4:
+        return None
+    same_run = np.concatenate([np.arange(a, b - 1) for a, b in runs])  # consecutive blocks of one run
+    pos = np.searchsorted(rows, same_run)
+    rho = float(np.sum(res[pos] * res[pos + 1]) / max(np.sum(res**2), 1e-30) * res.shape[0] / max(pos.size, 1))
+    rho = min(max(rho, 0.0), 0.9)
+    cov = float(res.reshape(-1) @ res.reshape(-1)) / dof * (1 + rho) / (1 - rho) * np.linalg.inv(A.T @ A)[-2:, -2:]
+    if np.sqrt(np.linalg.eigvalsh(cov).max()) > SPIN_MAX_SD:
+        return None
+    b = np.array([sol[-2], sol[-1], 0.0])
+    P = np.zeros((3, 3))
+    P[:2, :2] = cov
+    P[2, 2] = SPIN_UNKNOWN_VAR
+    return b, P, int(rows.size)
+
+
+SPIN_UNKNOWN_VAR = 1e2  # [m^2/s^4] the spin's "variance" of the bias along body z: no information
+
+
+def without_tilt_events(flow: dict, t_ns: np.ndarray) -> dict:
+    """The flow dict without the camera tilt measurements at the times ``t_ns``."""
+    keep = ~np.isin(flow["up_t_ns"], t_ns)
+    return flow | {k: flow[k][keep] for k in ("up_t_ns", "up", "up_cov")}
+
+
 def combine_estimates(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """Two independent Gaussian estimates (mean, covariance) of one vector combined by information."""
     Ia, Ib = np.linalg.inv(a[1]), np.linalg.inv(b[1])
@@ -575,9 +657,9 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
             gyro_f = gyro / (1.0 + np.where(gs.applied, gs.scale, 0.0))
             cfg = dataclasses.replace(cfg, flow_scale_error_axes=tuple(float(v) for v in np.where(
                 gs.applied, np.maximum(gs.residual_sigma, SCALE_RESIDUAL_FLOOR), cfg.flow_scale_error)))
-        # Offline, the forward filter starts from the accelerometer bias the flight's first turns found
-        # and the camera's vertical at its ends gives (re-levelled with it): its prior twice their
-        # covariance, as those data are used again.
+        # Offline, the forward filter starts from the accelerometer bias the flight's first turns found,
+        # the camera's vertical at its ends gives and a turn about the vertical in a hover gives
+        # (re-levelled with it): its prior twice their covariance, as those data are used again.
         found = accel_bias_from_flight(t_ns, gyro_f, accel, su, cfg, flow)
         from_camera = accel_bias_from_camera(t_ns, gyro_f, accel, su, cfg, flow)
         R0_f, ba0, P_ba0, widened = init.R0, None, None, None
@@ -593,6 +675,15 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                 # 2-3 sigma into it on drag_wind flights (0.06-0.14 m/s^2), never the camera's.
                 widened = disagreement_scale((found[0], found[1]), from_camera)
                 ba0, P_ba = combine_estimates((found[0], widened * found[1]), from_camera)
+        spin = accel_bias_from_spin(t_ns, accel, quat_to_matrix(q_imu), still)
+        spin_widened = None
+        if spin is not None:
+            # The turns' estimate across the vertical, from neither gravity's windows in motion nor
+            # the camera: widened where it disagrees with theirs (gusts during the turn).
+            other = (ba0, P_ba) if ba0 is not None else (np.zeros(3), np.eye(3) * cfg.accel_bias_sd**2)
+            spin_widened = disagreement_scale((spin[0][:2], spin[1][:2, :2]), (other[0][:2], other[1][:2, :2]))
+            ba0, P_ba = combine_estimates((spin[0], spin_widened * spin[1]), other)
+        if ba0 is not None:
             P_ba0 = 2.0 * P_ba
             R0_f = initialise(t_ns, gyro, accel, truth_q0, su.segs, accel_bias=ba0).R0
         if widened is not None and widened > 1.0:
@@ -643,6 +734,12 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                 "start": [round(float(v), 4) for v in res.accel_bias[0]],
                 "start_from_first_s": None if found is None else round(found[2], 1),
                 "start_from_camera_vertical": from_camera is not None,
+                # The turns in a hover (accel_bias_from_spin): blocks used, its x, y and widening, or None.
+                "start_from_turns": None if spin is None else {
+                    "blocks": spin[2], "seconds": round(spin[2] * SPIN_BLOCK_S, 1),
+                    "bias_xy": [round(float(v), 4) for v in spin[0][:2]],
+                    "sigma_xy": [round(float(np.sqrt(spin[1][i, i])), 4) for i in range(2)],
+                    "widened_by": round(spin_widened, 2)},
                 "first_pass_widened_by": None if widened is None else round(widened, 2),
                 "gravity_burst_s": round(cfg.accel_burst_s, 3), "gravity_burst_from": burst_from,
                 "gravity_residual_correlation": None if rho is None else round(rho, 3),
@@ -654,6 +751,16 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                 # The scale error each flow pair's covariance then allows for, per axis.
                 "allowed_in_flow": [round(float(v), 6) for v in cfg.flow_scale_errors]}
         source, ba_end = "motionless end", ba0
+        refused = res.camera_rejected_t_ns
+        if bwd is not None and refused is not None and refused.size:
+            # Ground normals the forward pass refused are left out of the backward pass too: both
+            # passes must stand on the same measurements for their combination to be a smoother, and
+            # a bad normal the backward pass happens to accept carries it off for seconds (a climb's
+            # normal 2.3 deg off, 4.7 sigma, within the gate of the backward's state and not the
+            # forward's: the smoothed tilt 0.5 deg off through the climb). Run again, alone.
+            bwd = run_backward(t_ns, gyro_f, accel, end[0], end[1], end[2], noise, cfg,
+                               without_tilt_events(flow, refused), still, accel_bias0=ba0, accel_bias_cov0=P_ba0)
+            bwd = dataclasses.replace(bwd, R=align_heading(bwd.R, res.R[-1]))
         if bwd is None:
             R_end, b_end, P_end, source = final_prior(t_ns, gyro_f, accel, res, noise, su.segs)
             ba_end = None

@@ -108,7 +108,8 @@ def run_backward(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R_end: n
                         res.flow_noise_scale, camera_tilt_used=res.camera_tilt_used,
                         camera_tilt_rejected=res.camera_tilt_rejected,
                         updates=None if res.updates is None else res.updates[::-1].copy(), P_at=P_at,
-                        accel_bias=None if res.accel_bias is None else res.accel_bias[::-1], P_last=res.P_last)
+                        accel_bias=None if res.accel_bias is None else res.accel_bias[::-1], P_last=res.P_last,
+                        camera_rejected_t_ns=None if res.camera_rejected_t_ns is None else -res.camera_rejected_t_ns[::-1])
 
 
 def align_heading(R_b: np.ndarray, R_ref: np.ndarray, k: int = -1) -> np.ndarray:

@@ -491,3 +491,55 @@ def test_the_heading_prior_is_a_gauge_with_or_without_a_truth():
     b = run_filter(t_ns, gyro, accel, without.init.R0, without.init.bias, without.P0, noise, cfg, None, without.still)
     # The body's up vector (tilt) is the same from both, to the filter's own arithmetic.
     assert np.degrees(np.arccos(np.clip((a.R[:, 2, :] * b.R[:, 2, :]).sum(axis=1), -1, 1))).max() < 0.01
+
+
+def _spin(rate_deg_s: float, accel_sd: float, centripetal: float = 0.0, seed: int = 4):
+    """A 20-s turn about the vertical at 200 Hz, tilted 1.5 deg, with an accelerometer bias, white
+    vibration and held horizontal accelerations (0.5-s steps of accel_sd): specific force, the
+    attitude given to the estimator (off by a constant 0.3-deg tilt) and the bias."""
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.constants import GRAVITY
+
+    rng = np.random.default_rng(seed)
+    n = 4000
+    t_ns = np.arange(n, dtype=np.int64) * 5_000_000
+    yaw = np.radians(rate_deg_s) * t_ns * 1e-9
+    R_true = Rotation.from_euler("z", yaw[:, None]) * Rotation.from_euler("x", 1.5, degrees=True)
+    a = np.repeat(rng.normal(0.0, accel_sd, (n // 100, 3)), 100, axis=0) * [1.0, 1.0, 0.0]
+    if centripetal:  # a turn in forward flight: the acceleration points at the turn's centre
+        a += centripetal * np.column_stack([-np.cos(yaw), -np.sin(yaw), np.zeros(n)])
+    b = np.array([0.04, -0.03, 0.05])
+    f = R_true.inv().apply(a + [0.0, 0.0, GRAVITY]) + b + rng.normal(0.0, 0.5, (n, 3))
+    R_est = (Rotation.from_euler("y", 0.3, degrees=True) * R_true).as_matrix()
+    return t_ns, f, R_est, b
+
+
+def test_a_turn_about_the_vertical_in_a_hover_tells_the_accelerometer_bias_from_tilt():
+    from pipeline.estimation.fuse import SPIN_MAX_SD, accel_bias_from_spin
+
+    # The constant tilt error of the attitude (0.3 deg = 0.05 m/s^2) goes into the run's constant,
+    # not into the bias: over twenty draws the errors in sigmas have mean ~0 and spread ~1.
+    z = []
+    for seed in range(20):
+        t_ns, f, R, b = _spin(30.0, 0.02, seed=seed)
+        est = accel_bias_from_spin(t_ns, f, R, np.zeros(t_ns.size, bool))
+        assert est is not None
+        b_est, P, blocks = est
+        sd = np.sqrt(np.diag(P)[:2])
+        assert sd.max() < 0.5 * SPIN_MAX_SD and blocks >= 38
+        z.append((b_est[:2] - b[:2]) / sd)
+    z = np.array(z)
+    assert np.all(np.abs(z.mean(axis=0)) < 0.5) and np.all((z.std(axis=0) > 0.5) & (z.std(axis=0) < 1.5)), z
+    # Still: no turn is used (the gyro reads the bias there, the accelerometer cannot).
+    assert accel_bias_from_spin(t_ns, f, R, np.ones(t_ns.size, bool)) is None
+    # Too slow a turn (5 deg/s, 100 deg in all) is no turn.
+    t_ns, f, R, _ = _spin(5.0, 0.02)
+    assert accel_bias_from_spin(t_ns, f, R, np.zeros(t_ns.size, bool)) is None
+    # A turn in forward flight carries its centripetal acceleration (1 m/s^2), which turns with the
+    # body as the bias does: refused.
+    t_ns, f, R, _ = _spin(30.0, 0.02, centripetal=1.0)
+    assert accel_bias_from_spin(t_ns, f, R, np.zeros(t_ns.size, bool)) is None
+    # Gusts (0.25 m/s^2 held for half-seconds) leave it looser than the gate: refused.
+    t_ns, f, R, _ = _spin(30.0, 0.25)
+    assert accel_bias_from_spin(t_ns, f, R, np.zeros(t_ns.size, bool)) is None

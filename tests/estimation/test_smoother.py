@@ -265,3 +265,20 @@ def test_a_backward_pass_begun_from_another_heading_is_the_same_pass_turned():
     finally:
         smoother.usable_cpus = one
     np.testing.assert_array_equal(seq.R, bwd.R)
+
+
+def test_the_filter_names_the_ground_normals_its_gate_refused():
+    """A camera tilt measurement 10 deg off among honest ones: the pass reports its time (the
+    smoother leaves it out of the backward pass too), and only its."""
+    t, gyro, accel, R, flow = _record(60.0)
+    k = np.arange(400, t.size - 400, 400)  # one normal every 2 s
+    up = R[k].inv().apply([0.0, 0.0, 1.0])
+    bad = 7
+    up[bad] = Rotation.from_rotvec([np.radians(10.0), 0.0, 0.0]).apply(up[bad])
+    flow = flow | {"up_t_ns": t[k], "up": up, "up_cov": np.tile(np.eye(3) * np.radians(0.2) ** 2, (k.size, 1, 1))}
+    P0 = np.diag([np.radians(1.0) ** 2] * 3 + [0.02**2] * 3)
+    out = run_filter(t, gyro, accel, R[0].as_matrix(), np.zeros(3), P0, NOISE, FilterConfig(), flow)
+    assert out.camera_tilt_rejected == 1
+    np.testing.assert_array_equal(out.camera_rejected_t_ns, [t[k[bad]]])
+    back = run_backward(t, gyro, accel, R[-1].as_matrix(), np.zeros(3), P0, NOISE, FilterConfig(), flow)
+    np.testing.assert_array_equal(back.camera_rejected_t_ns, [t[k[bad]]])  # on the forward clock
