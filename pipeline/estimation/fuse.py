@@ -699,13 +699,18 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
         # the two passes run at once (run_forward_backward). Else it starts from the forward's end.
         end = motionless_end_prior(t_ns, gyro_f, accel, quat_to_matrix(q_imu[-1]), noise, su.segs, ba0)
 
-        def passes(cfg: FilterConfig) -> tuple[FilterOutput, FilterOutput | None]:
-            args = {"t_ns": t_ns, "gyro": gyro_f, "accel": accel, "noise": noise, "config": cfg, "flow": flow,
+        def common(cfg: FilterConfig, fl: dict) -> dict:
+            return {"t_ns": t_ns, "gyro": gyro_f, "accel": accel, "noise": noise, "config": cfg, "flow": fl,
                     "still": still, "accel_bias0": ba0, "accel_bias_cov0": P_ba0}
-            forward = args | {"R0": R0_f, "b0": init.bias, "P0": P0}
+
+        def from_end(cfg: FilterConfig, fl: dict) -> dict:  # the backward pass from the motionless end
+            return common(cfg, fl) | {"R_end": end[0], "b_end": end[1], "P_end": end[2]}
+
+        def passes(cfg: FilterConfig) -> tuple[FilterOutput, FilterOutput | None]:
+            forward = common(cfg, flow) | {"R0": R0_f, "b0": init.bias, "P0": P0}
             if end is None:
                 return run_filter(**forward), None
-            return run_forward_backward(forward, args | {"R_end": end[0], "b_end": end[1], "P_end": end[2]})
+            return run_forward_backward(forward, from_end(cfg, flow))
 
         res, bwd = passes(cfg)
         rho = gravity_residual_correlation(t_ns, accel, res, still, GRAVITY_CORRELATION_LAG_S)
@@ -750,21 +755,21 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                 "pairs": gs.pairs, "applied": [bool(v) for v in gs.applied],
                 # The scale error each flow pair's covariance then allows for, per axis.
                 "allowed_in_flow": [round(float(v), 6) for v in cfg.flow_scale_errors]}
-        source, ba_end = "motionless end", ba0
+        # Ground normals the forward pass refused are left out of the backward pass too: both passes
+        # must stand on the same measurements for their combination to be a smoother, and a bad normal
+        # the backward pass happens to accept carries it off for seconds (a climb's normal 2.3 deg off,
+        # 4.7 sigma, within the gate of the backward's state and not the forward's: the smoothed tilt
+        # 0.5 deg off through the climb). Then the backward pass from a motionless end runs again, alone.
         refused = res.camera_rejected_t_ns
-        if bwd is not None and refused is not None and refused.size:
-            # Ground normals the forward pass refused are left out of the backward pass too: both
-            # passes must stand on the same measurements for their combination to be a smoother, and
-            # a bad normal the backward pass happens to accept carries it off for seconds (a climb's
-            # normal 2.3 deg off, 4.7 sigma, within the gate of the backward's state and not the
-            # forward's: the smoothed tilt 0.5 deg off through the climb). Run again, alone.
-            bwd = run_backward(t_ns, gyro_f, accel, end[0], end[1], end[2], noise, cfg,
-                               without_tilt_events(flow, refused), still, accel_bias0=ba0, accel_bias_cov0=P_ba0)
+        flow_b = flow if refused is None or not refused.size else without_tilt_events(flow, refused)
+        source, ba_end = "motionless end", ba0
+        if bwd is not None and flow_b is not flow:
+            bwd = run_backward(**from_end(cfg, flow_b))
             bwd = dataclasses.replace(bwd, R=align_heading(bwd.R, res.R[-1]))
         if bwd is None:
             R_end, b_end, P_end, source = final_prior(t_ns, gyro_f, accel, res, noise, su.segs)
             ba_end = None
-            bwd = run_backward(t_ns, gyro_f, accel, R_end, b_end, P_end, noise, cfg, flow, still)
+            bwd = run_backward(t_ns, gyro_f, accel, R_end, b_end, P_end, noise, cfg, flow_b, still)
         out["fused_smoothed"] = _entry(combine_two_filters(res, bwd, cfg.accel_tilt_floor_rad))
         info["fused_smoothed"] = {"backward_prior": source, "flow_used_backward": bwd.flow_used,
                                   "flow_rejected_backward": bwd.flow_rejected, "accel_used_backward": bwd.accel_used,
