@@ -63,6 +63,15 @@ class KeyframeConfig:
     # Flagging from 10 % on cost the drag_wind flights (gusts: there the accelerometer does not keep
     # the vertical in a climb): fused 0.299 -> 0.350 deg on seed 11, 0.193 -> 0.283 on seed 10.
     max_zoom: float = 0.3
+    # Below max_zoom a zooming baseline's normal has its covariance widened by 1 + (zoom / this)^2
+    # (x1.4 at 10 %, x4.7 at 29 %). Its least-squares covariance took no account of what makes a
+    # zooming pair's normal err beyond it: on 42 simulated flights (session 19) 11 of 462 climb and
+    # descent normals erred by more than 3 sigma (Rayleigh: 1 %), all in drag_wind climbs at 10-25 m
+    # (chi^2 median 1.45 in climbs, 0.43 in the survey), and a few of them carried a hover off by
+    # 0.5 deg (drag_wind 15). Widened: none beyond chi^2 13.8, climb median 1.19; fused summed over
+    # the 42 8.629 -> 8.423 deg, smoothed 7.107 -> 6.849, drag_wind 15 0.301 -> 0.160 (drag_wind 1,
+    # 10, 11 +0.02-0.05). The hard gate at 20 % instead: drag_wind summed 3.734 -> 3.783.
+    zoom_sigma_scale: float = 0.15
     # The least-squares covariance ignores the correlation of neighbouring tracks' errors; this
     # factor (measured as the median NEES of the simulated flights' measurements) makes it honest.
     cov_scale: float = 2.0
@@ -188,7 +197,9 @@ def keyframe_measurement(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist
     elif not np.isfinite(rot_sigma) or rot_sigma > config.max_rot_sigma_deg:
         rot_why = f"poorly conditioned (sigma {rot_sigma:.3f} deg)"
     n1 = R10 @ n0
-    cov1 = config.cov_scale * (R10 @ cov0 @ R10.T)
+    # A baseline that zooms (a climb or a descent) measures the normal from the divergence's
+    # asymmetry alone: its covariance is widened by 1 + (zoom / zoom_sigma_scale)^2 (zoom_sigma_scale).
+    cov1 = config.cov_scale * (R10 @ cov0 @ R10.T) * (1.0 + (u[2] / config.zoom_sigma_scale) ** 2)
     sigma = float(np.degrees(np.sqrt(max(np.trace(cov1), 0.0) / 2.0))) if with_normal else float("nan")
     why = ""
     if not with_normal or parallax < config.min_parallax:
