@@ -58,7 +58,7 @@ def test_fused_beats_the_gyro_and_the_peers_on_every_dynamics(flown):
     assert tilt["fused"] <= tilt["imu_only"]
     # Measured (seed 1, 130 s at 10 fps, session 9): fused 0.34 / 0.36 / 0.40 deg against gyro
     # integration's 1.33 / 1.05 / 1.42 and the best peer's 1.70 / 1.33 / 1.76; the smoother 0.29 /
-    # 0.32 / 0.32. Session 19: fused 0.198 / 0.235 / 0.201, the smoother 0.155 / 0.186 / 0.194.
+    # 0.32 / 0.32. Session 19: fused 0.200 / 0.235 / 0.177, the smoother 0.156 / 0.185 / 0.172.
     # (At 20 fps and 150 s, benchmarks/bench_fuse_dynamics.py, 0.04-0.22 of gyro's on most seeds.)
     assert total["fused"] < 0.4 * total["imu_only"]
     assert total["fused"] < 0.33 * best_peer
