@@ -71,11 +71,9 @@ def main() -> None:
     # As estimate_all runs it: the backward pass from the motionless end's own prior, both passes at
     # once on two threads where two cores are usable, then the combination.
     end = motionless_end_prior(T, G, A, np.eye(3), noise, static_segments(T, G, A, min_duration_s=2.0))
-    forward = {"t_ns": T, "gyro": G, "accel": A, "R0": np.eye(3), "b0": np.zeros(3), "P0": P0, "noise": noise,
-               "config": cfg, "flow": flow}
-    backward = forward | {"R_end": end[0], "b_end": end[1], "P_end": end[2]}
-    for key in ("R0", "b0", "P0"):
-        del backward[key]
+    common = {"t_ns": T, "gyro": G, "accel": A, "noise": noise, "config": cfg, "flow": flow}
+    forward = common | {"R0": np.eye(3), "b0": np.zeros(3), "P0": P0}
+    backward = common | {"R_end": end[0], "b_end": end[1], "P_end": end[2]}
     cores = os.sched_getaffinity(0)
     for label, pin in (("fused_smoothed (fwd|bwd+comb.)", None), ("  the same on one core", {min(cores)})):
         if pin:

@@ -694,10 +694,11 @@ def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, a
 @numba.njit(cache=True)
 def _apply_waiting(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, pend_cam, cam_f, cam_C, R_pend_cam,
                    accel_sigma, H, tilt_floor2, adapt, adapt_on, adapt_weight, accel_gate, adapt_cap, cam_floor2,
-                   cam_gate, cam_n_est, counts, updates, k, t_now, last_cam, M3, V3, C9, K9):
+                   cam_gate, cam_n_est, counts, updates, k, t_now, last_cam, M3, V3, C9, K9, cam_rej, cam_i):
     """Every measurement that waited (zero rate, gravity, camera tilt), applied now that no flow pair
     is open; ``counts`` (zero rate, gravity used, camera used, camera rejected) and ``updates[k]`` are
-    updated in place, and R, b, P. Returns the time of the last camera tilt update."""
+    updated in place, and R, b, P, and ``cam_rej[cam_i]`` set where the gate refuses the camera
+    event. Returns the time of the last camera tilt update."""
     if pend_acc or pend_zr:
         used = _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, accel_sigma, H,
                               tilt_floor2, adapt, adapt_on, adapt_weight, accel_gate, adapt_cap, M3, V3, C9, K9)
@@ -708,6 +709,8 @@ def _apply_waiting(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, p
         used, d2 = _apply_camera_tilt(R, b, P, cam_f, cam_C, R_pend_cam, H, cam_floor2, cam_gate, cam_n_est)
         counts[2] += used
         counts[3] += not used
+        if not used:
+            cam_rej[cam_i] = True
         if used:
             updates[k] |= 2
             last_cam = t_now
@@ -893,13 +896,10 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
                             rejected_run = 0
                 pre_on = False
                 j += 1
-                rej_before = counts[3]
                 last_cam = _apply_waiting(
                     R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend, pend_cam, cam_f, cam_C,
                     R_pend_cam, pend_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate, adapt_cap,
-                    cam_floor2, cam_gate, cam_n_est, counts, updates, k + 1, t_evt, last_cam, GM3, GV3, GC9, GK9)
-                if pend_cam and counts[3] > rej_before:
-                    cam_rej[pend_ci] = True
+                    cam_floor2, cam_gate, cam_n_est, counts, updates, k + 1, t_evt, last_cam, GM3, GV3, GC9, GK9, cam_rej, pend_ci)
                 pend_acc = pend_zr = pend_cam = False
             else:
                 R_clone[:, :] = R
@@ -1001,13 +1001,10 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
             _flush(P, R, R_e0, EB, ep, q_bias, q_abias, pre_on, J, Sig, S, L)
             dirty = True
         if not pre_on and (pend_acc or pend_zr or pend_cam):
-            rej_before = counts[3]
             last_cam = _apply_waiting(
                 R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend, pend_cam, cam_f, cam_C, R_pend_cam,
                 pend_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate, adapt_cap, cam_floor2,
-                cam_gate, cam_n_est, counts, updates, k + 1, tb, last_cam, GM3, GV3, GC9, GK9)
-            if pend_cam and counts[3] > rej_before:
-                cam_rej[pend_ci] = True
+                cam_gate, cam_n_est, counts, updates, k + 1, tb, last_cam, GM3, GV3, GC9, GK9, cam_rej, pend_ci)
             pend_acc = pend_zr = pend_cam = False
         for r in range(3):
             for c in range(3):

@@ -528,14 +528,16 @@ SPIN_MIN_BLOCKS = 8
 # lag-one correlation allows for (drag_wind spins: sigma 0.04-0.08, errors 0.12-0.21 m/s^2; calm
 # hovers 0.013-0.015 and errors within 2 sigma).
 SPIN_MAX_SD = 0.025
+SPIN_UNKNOWN_VAR = 1e2  # [m^2/s^4] the spin's "variance" of the bias along body z: no information
 
 
 def accel_bias_from_spin(t_ns: np.ndarray, accel: np.ndarray, R: np.ndarray,
                          still: np.ndarray) -> tuple[np.ndarray, np.ndarray, int] | None:
     """The accelerometer bias across the vertical (body x, y) [m/s^2] from turns about the vertical
     in a hover (a yaw spin), its covariance (3, 3; z left unknown) and the blocks used; None without
-    such a turn or where it leaves the bias looser than SPIN_MAX_SD. The indexing principle of strapdown alignment (Titterton & Weston, Strapdown
-    Inertial Navigation Technology, 2nd ed., 2004): the world-horizontal specific force of a
+    such a turn or where it leaves the bias looser than SPIN_MAX_SD. The indexing principle of
+    strapdown alignment (Titterton & Weston, Strapdown Inertial Navigation Technology, 2nd ed.,
+    2004): the world-horizontal specific force of a
     near-level body is a + g e + (R b_a)_h, the tilt error e and a hover's mean acceleration a
     constant over the turn, while the bias turns with the body and draws a circle of radius |b_h|.
     Least squares of SPIN_BLOCK_S block means on one constant per run of turning blocks and the
@@ -589,9 +591,6 @@ def accel_bias_from_spin(t_ns: np.ndarray, accel: np.ndarray, R: np.ndarray,
     P[:2, :2] = cov
     P[2, 2] = SPIN_UNKNOWN_VAR
     return b, P, int(rows.size)
-
-
-SPIN_UNKNOWN_VAR = 1e2  # [m^2/s^4] the spin's "variance" of the bias along body z: no information
 
 
 def without_tilt_events(flow: dict, t_ns: np.ndarray) -> dict:
