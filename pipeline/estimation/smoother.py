@@ -119,11 +119,24 @@ def align_heading(R_b: np.ndarray, R_ref: np.ndarray, k: int = -1) -> np.ndarray
     the heading, so a pass begun from another heading is the same pass turned."""
     M = R_ref @ R_b[k].T
     yaw = np.arctan2(M[1, 0] - M[0, 1], M[0, 0] + M[1, 1])
-    c, s = np.cos(yaw), np.sin(yaw)
-    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    n = R_b.shape[0]
-    # One (3, 3) x (3, 3n) product: numpy's batched matmul dispatches per matrix (~10x slower).
-    return np.ascontiguousarray((Rz @ np.transpose(R_b, (1, 0, 2)).reshape(3, 3 * n)).reshape(3, n, 3).transpose(1, 0, 2))
+    return _turned_about_up(R_b, np.cos(yaw), np.sin(yaw))
+
+
+@numba.njit(cache=True, nogil=True)
+def _turned_about_up(R, c, s):
+    """Rz R_k for every k, Rz the turn (c = cos, s = sin) about world up: only the first two rows mix.
+    R may be a reversed view (the backward pass's output): read in place, written contiguous. numpy's
+    (3, 3) x (3, 3n) product needed the stack transposed and copied around it (30-40 ms on 30 min at
+    200 Hz, a tenth of the smoother); this pass ~4 ms."""
+    n = R.shape[0]
+    out = np.empty((n, 3, 3))
+    for k in range(n):
+        for j in range(3):
+            r0, r1 = R[k, 0, j], R[k, 1, j]
+            out[k, 0, j] = c * r0 - s * r1
+            out[k, 1, j] = s * r0 + c * r1
+            out[k, 2, j] = R[k, 2, j]
+    return out
 
 
 def run_forward_backward(forward: dict, backward: dict) -> tuple[FilterOutput, FilterOutput]:
@@ -170,6 +183,43 @@ def _solve6(S, B, X, A):
         inv = 1.0 / A[r, r]
         for j in range(6):
             X[r, j] *= inv
+
+
+@numba.njit(cache=True)
+def _inverse_spd6(S, Si, L, Li):
+    """Si = S^-1 for a symmetric positive definite 6x6 S by Cholesky: S = L L^T, Li = L^-1 (lower
+    triangular), Si = Li^T Li (L, Li: scratch): about half the operations of the pivoted elimination
+    with six right-hand sides (_solve6) that the combination runs once a covariance segment (72 000
+    on 30 min at 200 Hz; the combination 123 -> 116 ms there). Returns False, Si untouched, where a
+    pivot is not positive (S not numerically positive definite): the caller then pivots."""
+    for j in range(6):
+        v = S[j, j]
+        for m in range(j):
+            v -= L[j, m] * L[j, m]
+        if not v > 0.0:
+            return False
+        d = np.sqrt(v)
+        L[j, j] = d
+        for i in range(j + 1, 6):
+            w = S[i, j]
+            for m in range(j):
+                w -= L[i, m] * L[j, m]
+            L[i, j] = w / d
+    for i in range(6):
+        Li[i, i] = 1.0 / L[i, i]
+        for j in range(i):
+            w = 0.0
+            for m in range(j, i):
+                w -= L[i, m] * Li[m, j]
+            Li[i, j] = w * Li[i, i]
+    for i in range(6):
+        for j in range(i, 6):
+            v = 0.0
+            for m in range(j, 6):  # Li[m, i] and Li[m, j] vanish above the diagonal: m >= max(i, j) = j
+                v += Li[m, i] * Li[m, j]
+            Si[i, j] = v
+            Si[j, i] = v
+    return True
 
 
 @numba.njit(cache=True)
@@ -260,7 +310,8 @@ def _combine_range(Rf, bf, Pf, f_at, Rb, bb, Pb_in, b_at, seg, k0, k1, tilt_floo
             for i in range(6):
                 for j in range(6):
                     S[i, j] = 0.5 * (Pfk[i, j] + Pb_in[bk, i, j] + Pfk[j, i] + Pb_in[bk, j, i])
-            _solve6(S, EYE, Si, SA)  # S0^-1
+            if not _inverse_spd6(S, Si, SA, T2):  # S0^-1 (T2: scratch here)
+                _solve6(S, EYE, Si, SA)
             _mm6(Si, Pfk, X0, False)  # S0^-1 P_f
         # g = S0^-1 U, alpha = U^T g, c_v = X^T U: the rank-one correction.
         for i in range(6):

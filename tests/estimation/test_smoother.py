@@ -133,6 +133,38 @@ def test_the_combination_is_the_textbook_two_filter_formula_at_every_sample():
                 np.testing.assert_allclose(sm.covariance(k), 0.5 * (P + P.T), rtol=0, atol=1e-7 * np.abs(P).max())
 
 
+def test_the_segments_inverse_by_cholesky_and_its_refusal_of_an_indefinite_matrix():
+    """_inverse_spd6 against numpy's inverse on covariances spanning the filter's scales (attitude
+    ~1e-6 rad^2, bias ~1e-10); an indefinite matrix is refused (the combination then pivots)."""
+    rng = np.random.default_rng(7)
+    Si, L, Li = np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6))
+    scale = np.diag([1e-3] * 3 + [1e-5] * 3)
+    for _ in range(50):
+        M = rng.normal(size=(6, 6))
+        S = scale @ (M @ M.T + 0.1 * np.eye(6)) @ scale
+        assert smoother._inverse_spd6(S, Si, L, Li)
+        np.testing.assert_allclose(Si @ S, np.eye(6), atol=1e-9)
+        np.testing.assert_allclose(Si, np.linalg.inv(S), rtol=1e-8, atol=0)
+    S = np.diag([1.0, 2.0, -1e-12, 1.0, 1.0, 1.0])
+    Si[:] = 7.0
+    assert not smoother._inverse_spd6(S, Si, L, Li)
+    assert np.all(Si == 7.0)
+
+
+def test_the_heading_turn_of_a_reversed_stack_is_the_turn_about_up():
+    """align_heading on a reversed view (as the backward pass hands it over) equals Rz R_k, and gives
+    the reference's heading at the chosen sample."""
+    R = Rotation.random(300, random_state=5).as_matrix()[::-1]
+    R_ref = Rotation.random(random_state=6).as_matrix()
+    out = smoother.align_heading(R, R_ref, k=-1)
+    M = R_ref @ R[-1].T
+    yaw = np.arctan2(M[1, 0] - M[0, 1], M[0, 0] + M[1, 1])
+    np.testing.assert_allclose(out, Rotation.from_euler("z", yaw).as_matrix() @ R, atol=1e-15)
+    assert out.flags.c_contiguous
+    D = R_ref @ out[-1].T  # what is left between the two at that sample has no turn about up
+    assert abs(np.arctan2(D[1, 0] - D[0, 1], D[0, 0] + D[1, 1])) < 1e-12
+
+
 def test_the_combination_on_two_threads_equals_one_thread(monkeypatch):
     fwd, bwd = _random_passes(2 * smoother.PARALLEL_MIN_SAMPLES, seed=4)
     monkeypatch.setattr(smoother, "usable_cpus", lambda: 2)
