@@ -21,8 +21,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
-def flow_errors_deg(folder: Path, truth_doc: dict) -> tuple[np.ndarray, np.ndarray]:
-    """Each flow pair's rotation error against the truth [deg], and its ok flag."""
+def flow_pairs_against_truth(folder: Path, truth_doc: dict):
+    """flow.parquet's rows (a DataFrame), each pair's start on the truth's clock [s from its first pose]
+    and the truth's rotation vector over the pair (n, 3) [rad], judged on the true camera-IMU offset."""
     import pandas as pd
     import pyarrow.parquet as pq
     from scipy.spatial.transform import Rotation, Slerp
@@ -34,9 +35,15 @@ def flow_errors_deg(folder: Path, truth_doc: dict) -> tuple[np.ndarray, np.ndarr
     slerp = Slerp((tt - tt[0]) * 1e-9, Rotation.from_quat(tr[["qw", "qx", "qy", "qz"]].to_numpy(), scalar_first=True))
     shift = int(round((truth_doc["camera"]["timeshift_cam_imu_s"] - offset) * 1e9))  # judged on the true clock
     span = (tt[-1] - tt[0]) * 1e-9
-    a = slerp(np.clip((df["t0_ns"].to_numpy() + shift - tt[0]) * 1e-9, 0, span))
-    b = slerp(np.clip((df["t1_ns"].to_numpy() + shift - tt[0]) * 1e-9, 0, span))
-    err = np.degrees(np.linalg.norm((a.inv() * b).as_rotvec() - df[["rx", "ry", "rz"]].to_numpy(), axis=1))
+    ta = np.clip((df["t0_ns"].to_numpy() + shift - tt[0]) * 1e-9, 0, span)
+    tb = np.clip((df["t1_ns"].to_numpy() + shift - tt[0]) * 1e-9, 0, span)
+    return df, ta, (slerp(ta).inv() * slerp(tb)).as_rotvec()
+
+
+def flow_errors_deg(folder: Path, truth_doc: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Each flow pair's rotation error against the truth [deg], and its ok flag."""
+    df, _, true = flow_pairs_against_truth(folder, truth_doc)
+    err = np.degrees(np.linalg.norm(true - df[["rx", "ry", "rz"]].to_numpy(), axis=1))
     return err, df["ok"].to_numpy()
 
 

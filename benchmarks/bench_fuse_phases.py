@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench_fuse_dynamics beside it
 
 ESTIMATORS = ("fused", "fused_smoothed", "imu_only")
 
@@ -29,20 +30,9 @@ def flow_heading_errors_deg(folder: Path, truth_doc: dict) -> tuple[np.ndarray, 
     """Per flow pair: its start on the truth's clock [s from the truth's first pose], its error about
     body z (flow - truth) [deg], the truth's turn about z [deg], and whether the filter used it (ok or
     axial_ok)."""
-    import pandas as pd
-    import pyarrow.parquet as pq
-    from scipy.spatial.transform import Rotation, Slerp
+    from bench_fuse_dynamics import flow_pairs_against_truth
 
-    df = pq.read_table(folder / "flow.parquet").to_pandas()
-    offset = json.loads(pq.read_schema(folder / "flow.parquet").metadata[b"flightfuse"])["time_offset_s"]
-    tr = pd.read_parquet(folder / "truth.parquet")
-    tt = tr["t_ns"].to_numpy()
-    slerp = Slerp((tt - tt[0]) * 1e-9, Rotation.from_quat(tr[["qw", "qx", "qy", "qz"]].to_numpy(), scalar_first=True))
-    shift = int(round((truth_doc["camera"]["timeshift_cam_imu_s"] - offset) * 1e9))  # judged on the true clock
-    span = (tt[-1] - tt[0]) * 1e-9
-    ta = np.clip((df["t0_ns"].to_numpy() + shift - tt[0]) * 1e-9, 0, span)
-    tb = np.clip((df["t1_ns"].to_numpy() + shift - tt[0]) * 1e-9, 0, span)
-    true = (slerp(ta).inv() * slerp(tb)).as_rotvec()
+    df, ta, true = flow_pairs_against_truth(folder, truth_doc)
     used = df["ok"].to_numpy() | df["axial_ok"].to_numpy()
     return ta, np.degrees(df["rz"].to_numpy() - true[:, 2]), np.degrees(true[:, 2]), used
 
