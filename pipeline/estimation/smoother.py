@@ -191,7 +191,9 @@ def _inverse_spd6(S, Si, L, Li):
     triangular), Si = Li^T Li (L, Li: scratch): about half the operations of the pivoted elimination
     with six right-hand sides (_solve6) that the combination runs once a covariance segment (72 000
     on 30 min at 200 Hz; the combination 123 -> 116 ms there). Returns False, Si untouched, where a
-    pivot is not positive (S not numerically positive definite): the caller then pivots."""
+    pivot is not positive (S not numerically positive definite): the caller then pivots. Not
+    ahrs._chol_solve (the RTS pass's A^-1 B for any B and size): with the identity as B its two
+    triangular solves made the combination 118 ms against this 100 (30 min at 200 Hz, one core)."""
     for j in range(6):
         v = S[j, j]
         for m in range(j):
