@@ -217,12 +217,12 @@ def _measuring_shift_s(model: CameraModel, cfg: FlowConfig) -> float:
     return model.timeshift_s if cfg.time_offset in ("auto", "camchain") else float(cfg.time_offset)
 
 
-def _tracked(tracker: KltTracker, img: np.ndarray, prev_mean: float | None, predict, warp=None):
+def _tracked(tracker: KltTracker, img: np.ndarray, prev_mean: float | None, predict, warp=None, levels=None):
     """One tracker step on ``img`` gain-matched to the previous frame's mean brightness (None: the
     first frame); (step, the matched image, img's mean)."""
     cur_mean = cv2.mean(img)[0]
     img_m = gain_matched(prev_mean, img, cur_mean) if prev_mean is not None else img
-    return tracker.step(img_m, predict, warp), img_m, cur_mean
+    return tracker.step(img_m, predict, warp, levels), img_m, cur_mean
 
 
 def turning_warp(model: CameraModel, prior_c: np.ndarray | None, predict, min_turn_rad: float,
@@ -337,7 +337,11 @@ def _measure(frames, model: CameraModel, gyro: GyroAttitude | None, cfg: FlowCon
         # Past the leading still frames the first pass tracks as it always did (no warp, no fit): its
         # brightness observations, and so the vignetting, are those of a plain tracker.
         warp = turning_warp(model, prior_c, predict, np.radians(cfg.warp_turn_deg), zooming) if restart is None else None
-        step, img_m, cur_mean = _tracked(tracker, img, prev_mean if prev_img is not None else None, predict, warp)
+        # Where the IMU says the camera stands still, the image moves by the gyro's turn (predicted) and
+        # a fraction of a pixel: Lucas-Kanade's base level alone reaches that (a third of its cost).
+        motionless = prev_t is not None and still is not None and _inside(still, prev_t + shift_ns, t_cam + shift_ns)
+        step, img_m, cur_mean = _tracked(tracker, img, prev_mean if prev_img is not None else None, predict, warp,
+                                         0 if motionless else None)
         if observing and step is not None and step.ids.size:
             moving_frames += _observe_brightness(obs, i, step, img_m)
             if moving_frames >= cfg.vignetting_frames:
@@ -353,7 +357,7 @@ def _measure(frames, model: CameraModel, gyro: GyroAttitude | None, cfg: FlowCon
                     tracker.flatten(flat)
                     img = cv2.multiply(img, flat, dtype=cv2.CV_8U)
                     cur_mean = cv2.mean(img)[0]
-        motionless = step is not None and still is not None and _inside(still, prev_t + shift_ns, t_cam + shift_ns)
+        motionless = motionless and step is not None
         if first_pass and i == 0:
             # The still start: a motionless interval that begins with the frames (the first frame may
             # come a little before the IMU's first sample).

@@ -62,6 +62,39 @@ class TrackerConfig:
     # lands some tracks in other minima, and seed 3's fused yaw went 0.208 -> 0.296 deg (session 11).
     carry_translation: bool = False
     retrack_lost_share: float = 0.2
+    # A warp turning by less than this is applied as a resize and a whole-pixel shift
+    # (similarity_warped): the flow asks for a turning warp from 0.25 deg a frame (FlowConfig.warp_turn_deg),
+    # so below it the warp is for a zoom, and the turn left to Lucas-Kanade is one it meets unwarped anyway.
+    resize_turn_deg: float = 0.25
+
+
+def similarity_warped(img: np.ndarray, warp: np.ndarray, resize_turn_rad: float) -> tuple[np.ndarray, np.ndarray]:
+    """``img`` warped by about the similarity ``warp`` (2, 3), bicubic, its edge pixels repeated; and
+    the affine map (2, 3) it was warped by exactly.
+
+    Where the similarity turns by less than ``resize_turn_rad`` it is applied as a zoom alone: a
+    bicubic cv2.resize and a shift by whole pixels, the map then differing from ``warp`` by its small
+    turn and by under half a pixel of shift (which Lucas-Kanade takes up from the prediction). That is
+    the same bicubic warp as warpAffine's by the map returned (to one grey level, on 0.01-0.6 % of the
+    pixels), in a tenth of its time: cv2.resize is separable and vectorised, warpAffine's bicubic
+    path is not (0.3 against 2.5 ms for a 640 x 480 frame)."""
+    h, w = img.shape[:2]
+    s = float(np.hypot(warp[0, 0], warp[1, 0]))
+    if abs(np.arctan2(warp[1, 0], warp[0, 0])) >= resize_turn_rad or not 0.5 < s < 2.0:
+        return cv2.warpAffine(img, warp, (w, h), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE), warp
+    W, H = int(round(w * s)), int(round(h * s))
+    sx, sy = W / w, H / h
+    # cv2.resize maps pixel p to sx (p + 0.5) - 0.5; the shift o puts the image centre within half a
+    # pixel of where the similarity puts it.
+    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    to = warp[:, :2] @ c + warp[:, 2]
+    ox, oy = int(round(sx * (c[0] + 0.5) - 0.5 - to[0])), int(round(sy * (c[1] + 0.5) - 0.5 - to[1]))
+    big = cv2.resize(img, (W, H), interpolation=cv2.INTER_CUBIC)
+    left, top, right, bottom = max(-ox, 0), max(-oy, 0), max(ox + w - W, 0), max(oy + h - H, 0)
+    if left or top or right or bottom:
+        big = cv2.copyMakeBorder(big, top, bottom, left, right, cv2.BORDER_REPLICATE)
+    out = np.ascontiguousarray(big[oy + top:oy + top + h, ox + left:ox + left + w])
+    return out, np.array([[sx, 0.0, 0.5 * sx - 0.5 - ox], [0.0, sy, 0.5 * sy - 0.5 - oy]])
 
 
 @dataclass
@@ -149,10 +182,12 @@ class KltTracker:
     def _cohorts(self) -> int:
         return max(self.config.max_age_frames // max(self.config.refresh_frames, 1), 1)
 
-    def step(self, img: np.ndarray, predict=None, warp: np.ndarray | None = None) -> TrackStep | None:
+    def step(self, img: np.ndarray, predict=None, warp: np.ndarray | None = None,
+             levels: int | None = None) -> TrackStep | None:
         """Track into ``img``; ``predict(points) -> points`` gives starting positions (or None);
         ``warp`` (2, 3): the predicted image motion as a similarity, that the previous frame is warped
-        by before Lucas-Kanade (or None)."""
+        by before Lucas-Kanade (or None); ``levels``: the pyramid levels for a predicted step, where
+        the caller knows better than the config (None: ``config.levels``)."""
         cfg = self.config
         self._frame += 1
         if self._img is None:
@@ -194,14 +229,13 @@ class KltTracker:
             # over the image, which the current frame is not, and through a climb's warped frames
             # the keyframes' tracks drifted: on 27 simulated flights 11 ground normals over
             # climbing baselines erred by more than 4 sigma (up to 2.5 deg), against 1 bicubic.
-            src = cv2.warpAffine(self._img, warp, (img.shape[1], img.shape[0]), flags=cv2.INTER_CUBIC,
-                                 borderMode=cv2.BORDER_REPLICATE)
+            src, warp = similarity_warped(self._img, warp, np.radians(cfg.resize_turn_deg))
             prev = (self._pts @ warp[:, :2].T.astype(np.float32) + warp[:, 2].astype(np.float32)).reshape(-1, 1, 2)
         if predict is not None:
             rotated = np.asarray(predict(self._pts), np.float32).reshape(-1, 2)  # the gyro's part
             carried = cfg.carry_translation and self._residual is not None
             guess = (rotated + self._carried(self._ids, self._pts) if carried else rotated).reshape(-1, 1, 2)
-            c, good = self._track(src, img, prev, guess, 0 if carried else cfg.levels)
+            c, good = self._track(src, img, prev, guess, 0 if carried else (cfg.levels if levels is None else levels))
             if carried and good.mean() < 1.0 - cfg.retrack_lost_share:
                 c, good = self._track(src, img, prev, guess, cfg.levels)
             # Kept only for the carry (off by default): no indexing on the hot path otherwise.

@@ -53,15 +53,16 @@ def vignetting_from_tracks(frame: np.ndarray, track: np.ndarray, x: np.ndarray, 
     frame, tinv, L, T = frame[seen], np.unique(tinv[seen], return_inverse=True)[1], L[seen], T[seen]
     _, finv = np.unique(frame, return_inverse=True)
     nt, nf = np.bincount(tinv), np.bincount(finv)
+    # The terms within each track (their track means removed: the track's radiance absorbs them) do not
+    # change over the steps: their least-squares solver (the pseudo-inverse, 3 x n) is computed once.
+    Tc = T - np.column_stack([np.bincount(tinv, T[:, j]) / nt for j in range(3)])[tinv]
+    solve = np.linalg.pinv(Tc)
     coeffs, g = np.zeros(3), np.zeros(nf.size)
     for _ in range(iterations):
         l = np.bincount(tinv, L - T @ coeffs - g[finv]) / nt
         g = np.bincount(finv, L - T @ coeffs - l[tinv]) / nf
-        # The terms within each track (their track means removed: the track's radiance absorbs them).
         r = L - g[finv]
-        Tc = T - np.column_stack([np.bincount(tinv, T[:, j]) / nt for j in range(3)])[tinv]
-        rc = r - (np.bincount(tinv, r) / nt)[tinv]
-        coeffs = np.linalg.lstsq(Tc, rc, rcond=None)[0]
+        coeffs = solve @ (r - (np.bincount(tinv, r) / nt)[tinv])
     return coeffs
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -9,7 +10,7 @@ from pipeline.sim.camera import R_BODY_CAM_DOWN, CameraMount, FrameRenderer, Pin
 from pipeline.so3 import matrix_to_rotvec, quat_from_rotvec, quat_to_matrix
 from pipeline.vision.rotation import rotation_from_flow
 from pipeline.vision.flow import CameraModel, FlowConfig, _predictor, turning_warp
-from pipeline.vision.tracker import KltTracker, TrackerConfig
+from pipeline.vision.tracker import KltTracker, TrackerConfig, similarity_warped
 
 CAMERA = PinholeCamera(distortion=(-0.12, 0.05, 1e-4, -2e-4, 0.0))
 MOUNT = CameraMount(R_body_cam=R_BODY_CAM_DOWN.copy(), lever_arm_m=np.zeros(3))
@@ -187,3 +188,27 @@ def test_the_zoom_carried_into_the_prediction_halves_a_low_climbs_track_errors()
     plain, predicted = median_error_px(False), median_error_px(True)
     assert plain > 0.06  # the lean this guards against (0.085 px here)
     assert predicted < 0.6 * plain  # 0.041 px
+
+
+@pytest.mark.parametrize("scale", [0.97, 0.995, 1.004, 1.03])
+def test_a_zoom_warp_is_the_bicubic_warp_by_the_map_it_returns(frames, scale):
+    """A similarity that barely turns is applied as a resize and a whole-pixel shift: the image is
+    warpAffine's bicubic warp by the returned map, and that map is the zoom asked for, within half a
+    pixel of shift and the small turn left out."""
+    img = frames[1][70]
+    h, w = img.shape
+    asked = cv2.getRotationMatrix2D((300.0, 250.0), 0.1, scale)
+    asked[:, 2] += (1.3, -0.7)
+    out, used = similarity_warped(img, asked, np.radians(0.25))
+    assert out.shape == img.shape and out.flags.c_contiguous
+    ref = cv2.warpAffine(img, used, (w, h), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+    diff = np.abs(out.astype(int) - ref.astype(int))
+    assert diff.max() <= 1 and (diff > 0).mean() < 0.01  # rounding: 0.01-0.6 % of the pixels
+    assert np.allclose(np.diag(used[:, :2]), scale, atol=1.5 / min(h, w)) and used[0, 1] == used[1, 0] == 0.0
+    grid = np.array([[x, y, 1.0] for x in (0.0, w / 2, w - 1.0) for y in (0.0, h / 2, h - 1.0)])
+    assert np.abs(grid @ used.T - grid @ asked.T).max() < 0.5 + np.radians(0.1) * np.hypot(w, h)
+    # A turn from the threshold on is warped as asked.
+    turned = cv2.getRotationMatrix2D((320.0, 240.0), 0.3, scale)
+    out, used = similarity_warped(img, turned, np.radians(0.25))
+    assert used is turned
+    assert np.array_equal(out, cv2.warpAffine(img, turned, (w, h), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE))
