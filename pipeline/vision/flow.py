@@ -338,7 +338,8 @@ def _measure(frames, model: CameraModel, gyro: GyroAttitude | None, cfg: FlowCon
         # brightness observations, and so the vignetting, are those of a plain tracker.
         warp = turning_warp(model, prior_c, predict, np.radians(cfg.warp_turn_deg), zooming) if restart is None else None
         # Where the IMU says the camera stands still, the image moves by the gyro's turn (predicted) and
-        # a fraction of a pixel: Lucas-Kanade's base level alone reaches that (a third of its cost).
+        # a fraction of a pixel: Lucas-Kanade's base level alone reaches that, without the coarse
+        # level's 0.3-0.8 ms a frame (200 tracks, 21-px window).
         motionless = prev_t is not None and still is not None and _inside(still, prev_t + shift_ns, t_cam + shift_ns)
         step, img_m, cur_mean = _tracked(tracker, img, prev_mean if prev_img is not None else None, predict, warp,
                                          0 if motionless else None)
