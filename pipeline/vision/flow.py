@@ -15,7 +15,7 @@ from pipeline.vision.keyframe import KeyframeConfig, KeyframeMeasurement, keyfra
 from pipeline.vision.gyro_prior import GyroAttitude, TiltPrior
 from pipeline.vision.rotation import rotation_from_flow
 from pipeline.vision.time_offset import estimate_time_offset
-from pipeline.vision.tracker import KltTracker, TrackerConfig
+from pipeline.vision.tracker import TURN_WARP_DEG, KltTracker, TrackerConfig
 from pipeline.vision.vignetting import flat_field, vignetting_from_tracks
 
 
@@ -92,7 +92,7 @@ class FlowConfig:
     keyframe_gate_deg: float = 1.0  # keyframe rotations further than this from the gyro's are flagged
     # Where the camera turns about its optical axis by more than this between frames [deg], the
     # previous frame is turned by the gyro's prediction before tracking (KltTracker.step's warp).
-    warp_turn_deg: float = 0.25
+    warp_turn_deg: float = TURN_WARP_DEG
     # Where the last pair's plane fit zoomed by more than this (|t_z / d| a frame: a climb or descent
     # near the ground), the prediction and the warp also carry that pair's translation over the plane
     # (its zoom), which the gyro cannot see: Lucas-Kanade's translational window then no longer sees

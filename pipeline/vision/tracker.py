@@ -28,6 +28,12 @@ import cv2
 import numpy as np
 
 
+#: The turn a frame [deg] from which the previous frame is turned before tracking (FlowConfig.warp_turn_deg)
+#: and below which a warp is applied as a zoom alone (TrackerConfig.resize_turn_deg): one value, so
+#: that no turn the flow leaves unwarped is warped, nor one it warps left out.
+TURN_WARP_DEG = 0.25
+
+
 @dataclass
 class TrackerConfig:
     max_tracks: int = 200
@@ -63,9 +69,9 @@ class TrackerConfig:
     carry_translation: bool = False
     retrack_lost_share: float = 0.2
     # A warp turning by less than this is applied as a resize and a whole-pixel shift
-    # (similarity_warped): the flow asks for a turning warp from 0.25 deg a frame (FlowConfig.warp_turn_deg),
-    # so below it the warp is for a zoom, and the turn left to Lucas-Kanade is one it meets unwarped anyway.
-    resize_turn_deg: float = 0.25
+    # (similarity_warped): the flow asks for a turning warp from TURN_WARP_DEG a frame, so below it the
+    # warp is for a zoom, and the turn left to Lucas-Kanade is one it meets unwarped anyway.
+    resize_turn_deg: float = TURN_WARP_DEG
 
 
 def similarity_warped(img: np.ndarray, warp: np.ndarray, resize_turn_rad: float) -> tuple[np.ndarray, np.ndarray]:
