@@ -72,11 +72,16 @@ class TrackerConfig:
     # (similarity_warped): the flow asks for a turning warp from TURN_WARP_DEG a frame, so below it the
     # warp is for a zoom, and the turn left to Lucas-Kanade is one it meets unwarped anyway.
     resize_turn_deg: float = TURN_WARP_DEG
+    # A warp that turns without zooming (its scale within this of 1: the hover's yaw spins, most of
+    # the turning warps) is bilinear; one that zooms stays bicubic (KltTracker.step says why).
+    bilinear_turn_scale: float = 0.002
 
 
-def similarity_warped(img: np.ndarray, warp: np.ndarray, resize_turn_rad: float) -> tuple[np.ndarray, np.ndarray]:
+def similarity_warped(img: np.ndarray, warp: np.ndarray, resize_turn_rad: float,
+                      bilinear_scale: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """``img`` warped by about the similarity ``warp`` (2, 3), bicubic, its edge pixels repeated; and
-    the affine map (2, 3) it was warped by exactly.
+    the affine map (2, 3) it was warped by exactly. A turn whose scale is within ``bilinear_scale``
+    of 1 is warped bilinearly instead (warpAffine's bilinear path is vectorised: 0.27 against 2.1 ms).
 
     Where the similarity turns by less than ``resize_turn_rad`` it is applied as a zoom alone: a
     bicubic cv2.resize and a shift by whole pixels, the map then differing from ``warp`` by its small
@@ -87,7 +92,8 @@ def similarity_warped(img: np.ndarray, warp: np.ndarray, resize_turn_rad: float)
     h, w = img.shape[:2]
     s = float(np.hypot(warp[0, 0], warp[1, 0]))
     if abs(np.arctan2(warp[1, 0], warp[0, 0])) >= resize_turn_rad or not 0.5 < s < 2.0:
-        return cv2.warpAffine(img, warp, (w, h), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE), warp
+        flags = cv2.INTER_LINEAR if abs(s - 1.0) < bilinear_scale else cv2.INTER_CUBIC
+        return cv2.warpAffine(img, warp, (w, h), flags=flags, borderMode=cv2.BORDER_REPLICATE), warp
     W, H = int(round(w * s)), int(round(h * s))
     sx, sy = W / w, H / h
     # cv2.resize maps pixel p to sx (p + 0.5) - 0.5; the shift o puts the image centre within half a
@@ -235,7 +241,10 @@ class KltTracker:
             # over the image, which the current frame is not, and through a climb's warped frames
             # the keyframes' tracks drifted: on 27 simulated flights 11 ground normals over
             # climbing baselines erred by more than 4 sigma (up to 2.5 deg), against 1 bicubic.
-            src, warp = similarity_warped(self._img, warp, np.radians(cfg.resize_turn_deg))
+            # A turn without a zoom is warped bilinearly all the same: on 11 flights (the demo's
+            # spins, lawns, every dynamics kind) the flow's median and p99 errors were unchanged
+            # to 0.0001 deg and the fused RMSE summed 2.40 -> 2.33 deg, for a tenth of the time.
+            src, warp = similarity_warped(self._img, warp, np.radians(cfg.resize_turn_deg), cfg.bilinear_turn_scale)
             prev = (self._pts @ warp[:, :2].T.astype(np.float32) + warp[:, 2].astype(np.float32)).reshape(-1, 1, 2)
         if predict is not None:
             rotated = np.asarray(predict(self._pts), np.float32).reshape(-1, 2)  # the gyro's part

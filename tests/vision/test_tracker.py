@@ -212,3 +212,14 @@ def test_a_zoom_warp_is_the_bicubic_warp_by_the_map_it_returns(frames, scale):
     out, used = similarity_warped(img, turned, np.radians(0.25))
     assert used is turned
     assert np.array_equal(out, cv2.warpAffine(img, turned, (w, h), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE))
+
+
+def test_a_turn_without_a_zoom_is_warped_bilinearly_and_one_with_a_zoom_bicubically(frames):
+    img = frames[1][70]
+    h, w = img.shape
+    for scale, flags in ((1.0, cv2.INTER_LINEAR), (1.0005, cv2.INTER_LINEAR), (0.99, cv2.INTER_CUBIC),
+                         (1.01, cv2.INTER_CUBIC)):
+        turned = cv2.getRotationMatrix2D((320.0, 240.0), 1.2, scale)
+        out, used = similarity_warped(img, turned, np.radians(0.25), bilinear_scale=0.002)
+        assert used is turned
+        assert np.array_equal(out, cv2.warpAffine(img, turned, (w, h), flags=flags, borderMode=cv2.BORDER_REPLICATE))
