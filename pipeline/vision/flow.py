@@ -40,10 +40,14 @@ class CameraModel:
 class FlowConfig:
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     # The vignetting is measured from the tracks' brightness over this many frames in which the image
-    # moves (pipeline.vision.vignetting): the flight's first, in the flow stage's first pass
-    # (measure_first_pass), or each span's when measure_pairs is given none; then the frames are
-    # flattened. 0: never.
-    vignetting_frames: int = 300
+    # moves, with at least vignetting_observations track observations (pipeline.vision.vignetting):
+    # the flight's first, in the flow stage's first pass (measure_first_pass), or each span's when
+    # measure_pairs is given none; then the frames are flattened. 0: never. Its error is the model's
+    # and the ground's, not the data's: against the simulator's true fall-off the log V rms summed
+    # over nine flights was 0.172 from 300 frames and 0.164 from 150 (fused and the flow's errors
+    # unchanged), and the first pass tracks 150 frames fewer (~0.55 s of the demo's stage).
+    vignetting_frames: int = 150
+    vignetting_observations: int = 30_000  # in moving frames; 1.5 x vignetting.MIN_OBSERVATIONS: low texture observes longer
     min_inliers: int = 25
     min_inlier_ratio: float = 0.5
     max_residual_px: float = 1.0
@@ -315,6 +319,7 @@ def _measure(frames, model: CameraModel, gyro: GyroAttitude | None, cfg: FlowCon
     observing = cfg.vignetting_frames > 0 and vignetting is None
     obs: list[np.ndarray] = []
     moving_frames = 0
+    observed = 0  # track observations in the moving frames
     flat = None  # the flat field, once the vignetting is measured
     given = vignetting
     vignetting = np.zeros(3) if given is None else np.asarray(given, dtype=float)
@@ -344,8 +349,10 @@ def _measure(frames, model: CameraModel, gyro: GyroAttitude | None, cfg: FlowCon
         step, img_m, cur_mean = _tracked(tracker, img, prev_mean if prev_img is not None else None, predict, warp,
                                          0 if motionless else None)
         if observing and step is not None and step.ids.size:
-            moving_frames += _observe_brightness(obs, i, step, img_m)
-            if moving_frames >= cfg.vignetting_frames:
+            if _observe_brightness(obs, i, step, img_m):
+                moving_frames += 1
+                observed += step.ids.size
+            if moving_frames >= cfg.vignetting_frames and observed >= cfg.vignetting_observations:
                 vignetting = _vignetting_of(obs, model)
                 if first_pass:
                     # Measured while still motionless: this frame's pair is the second pass's first.
