@@ -16,7 +16,7 @@ from pipeline.vision.gyro_prior import GyroAttitude, TiltPrior
 from pipeline.vision.rotation import rotation_from_flow
 from pipeline.vision.time_offset import estimate_time_offset
 from pipeline.vision.tracker import TURN_WARP_DEG, KltTracker, TrackerConfig
-from pipeline.vision.vignetting import flat_field, vignetting_from_tracks
+from pipeline.vision.vignetting import MIN_OBSERVATIONS, flat_field, vignetting_from_tracks
 
 
 @dataclass(frozen=True)
@@ -47,7 +47,8 @@ class FlowConfig:
     # over nine flights was 0.172 from 300 frames and 0.164 from 150 (fused and the flow's errors
     # unchanged), and the first pass tracks 150 frames fewer (~0.55 s of the demo's stage).
     vignetting_frames: int = 150
-    vignetting_observations: int = 30_000  # in moving frames; 1.5 x vignetting.MIN_OBSERVATIONS: low texture observes longer
+    # In moving frames (the fit needs MIN_OBSERVATIONS of tracks seen twice): low texture observes longer.
+    vignetting_observations: int = 3 * MIN_OBSERVATIONS // 2
     min_inliers: int = 25
     min_inlier_ratio: float = 0.5
     max_residual_px: float = 1.0
