@@ -161,15 +161,6 @@ class FilterConfig:
     # demo's first camera update, 0.35 deg of tilt in its gravity-only descent. Considered: nine
     # dynamics flights' fused summed 2.77 -> 2.59 deg, the demo 0.26 -> 0.22 deg.
     camera_tilt_considers_accel_bias: bool = True
-    # A vertical (gravity's direction, the ground's normal) measures roll and pitch, never heading. The
-    # optimal gain still turns the heading, through its correlation with the tilt and the gyro bias (a
-    # linearisation of the turns before), as the smoother's combination did until it kept the forward
-    # heading. False: the attitude rows of those updates' gain are kept off world up (the covariance
-    # follows the gain used). Session 25, fused / smoothed summed over 17 flights 3.665 / 3.122 ->
-    # 3.573 / 3.005 deg (tilt the same to the digit: all of it is heading), over 11 more flights with
-    # another flow 2.331 -> 2.326 deg: a heading left to the flow and the gyro, not to the gravity
-    # windows' corrections.
-    vertical_moves_heading: bool = False
     # The accelerometer's bias as a state (body frame): gravity measures the vertical plus the bias's
     # part across it (0.05 m/s^2 is 0.3 deg), the camera's ground normal measures the vertical alone,
     # and turns rotate the bias against gravity; so in flight the bias is learned and gravity then gives
@@ -556,35 +547,18 @@ def _apply_into(R, b, P, y, C, Sy, gate, Si, K):
 
 
 @numba.njit(cache=True)
-def _apply_estimating(R, b, P, y, C, Sy, gate, n_est, level=False):
+def _apply_estimating(R, b, P, y, C, Sy, gate, n_est):
     """As _apply, but only the first ``n_est`` states are corrected (a Schmidt update: the rest are
     considered, their gain rows zero): P <- P - K C^T - C K^T + K Sy K^T with K = [C_s Sy^-1; 0],
     which leaves the considered block alone and is exact for any gain. (_apply keeps the shorter
-    P - K C^T, exact for the optimal gain only: it is the flow pairs' hot path.) With ``level`` the
-    attitude rows of K are kept off world up (u = R^T e_z in body axes: K_att <- (I - u u^T) K_att),
-    for a measurement of the vertical, which carries no heading (FilterConfig.vertical_moves_heading)."""
+    P - K C^T, exact for the optimal gain only: it is the flow pairs' hot path.)"""
     Si = _inv3(Sy, np.empty((3, 3)))
     d2 = _quad3(y, Si)
     if d2 > gate:
         return False, d2
     nx = P.shape[0]
     K = np.zeros((nx, 3))
-    for r in range(n_est):
-        for c in range(3):
-            K[r, c] = C[r, 0] * Si[0, c] + C[r, 1] * Si[1, c] + C[r, 2] * Si[2, c]
-    if level:
-        u0, u1, u2 = R[2, 0], R[2, 1], R[2, 2]
-        for c in range(3):
-            proj = u0 * K[0, c] + u1 * K[1, c] + u2 * K[2, c]
-            K[0, c] -= u0 * proj
-            K[1, c] -= u1 * proj
-            K[2, c] -= u2 * proj
-    d0 = K[0, 0] * y[0] + K[0, 1] * y[1] + K[0, 2] * y[2]
-    d1 = K[1, 0] * y[0] + K[1, 1] * y[1] + K[1, 2] * y[2]
-    d2_ = K[2, 0] * y[0] + K[2, 1] * y[1] + K[2, 2] * y[2]
-    for r in range(3, nx):
-        b[r - 3] += K[r, 0] * y[0] + K[r, 1] * y[1] + K[r, 2] * y[2]
-    _rotate_by(R, d0, d1, d2_)
+    _correct(R, b, C, Si, y, K, n_est)
     KS = np.empty((nx, 3))  # K Sy
     for r in range(nx):
         for c in range(3):
@@ -642,11 +616,10 @@ def _adapt_noise(adapt, d2_nominal, dof, weight, huber_k, cap):
 
 
 @numba.njit(cache=True)
-def _apply_camera_tilt(R, b, P, up, cov, R_meas, H, floor2, gate, n_est, level):
+def _apply_camera_tilt(R, b, P, up, cov, R_meas, H, floor2, gate, n_est):
     """World up measured in the body frame by the camera (the ground's normal) when the attitude was
     ``R_meas``: rotated into the current body frame, H = [[up_b]x, 0], noise its covariance (rank 2,
-    the radial direction carries no information) plus ``floor2`` I; ``level``: no heading correction
-    (_apply_estimating)."""
+    the radial direction carries no information) plus ``floor2`` I."""
     Rrel, fb, h = _vertical_measurement(R, R_meas, up, H)
     T = np.empty((3, 3))
     Rm = np.empty((3, 3))
@@ -657,15 +630,14 @@ def _apply_camera_tilt(R, b, P, up, cov, R_meas, H, floor2, gate, n_est, level):
     C = np.empty((P.shape[0], 3))
     Sy = np.empty((3, 3))
     _gain_terms(P, H, Rm, C, Sy)
-    return _apply_estimating(R, b, P, fb - h, C, Sy, gate, n_est, level)
+    return _apply_estimating(R, b, P, fb - h, C, Sy, gate, n_est)
 
 
 @numba.njit(cache=True)
 def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, accel_sigma, H, tilt_floor2,
-                   adapt, adapt_on, adapt_weight, accel_gate, adapt_cap, M3, V3, C9, K9, level):
+                   adapt, adapt_on, adapt_weight, accel_gate, adapt_cap, M3, V3, C9, K9):
     """The zero-rate and gravity measurements that waited for the open flow pair to close.
-    ``adapt`` holds [EMA of the gravity NIS per dof, sum of scales, updates] (_adapt_noise);
-    ``level``: gravity's update corrects no heading (_apply_estimating).
+    ``adapt`` holds [EMA of the gravity NIS per dof, sum of scales, updates] (_adapt_noise).
     ``M3`` (4, 3, 3), ``V3`` (4, 3), ``C9``, ``K9`` (9, 3): scratch (a gravity window's update made a
     dozen small allocations, ~35 ns each)."""
     zr, S0, Si, Rrel = M3[0], M3[1], M3[2], M3[3]
@@ -713,12 +685,7 @@ def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, a
             scale = _adapt_noise(adapt, d2n, 2.0, adapt_weight, HUBER_K, adapt_cap)
         for i in range(3):
             S0[i, i] += scale * accel_sigma**2
-        if level:
-            # The general covariance form (exact for the level gain); its three small allocations
-            # cost ~0.1 us a window at 10 windows a second.
-            used, d2 = _apply_estimating(R, b, P, y, C9, S0, accel_gate, P.shape[0], True)
-        else:
-            used, d2 = _apply_into(R, b, P, y, C9, S0, accel_gate, Si, K9)
+        used, d2 = _apply_into(R, b, P, y, C9, S0, accel_gate, Si, K9)
         if used:
             _tilt_floor(R, P, tilt_floor2)
     return used
@@ -727,19 +694,19 @@ def _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, a
 @numba.njit(cache=True)
 def _apply_waiting(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, pend_cam, cam_f, cam_C, R_pend_cam,
                    accel_sigma, H, tilt_floor2, adapt, adapt_on, adapt_weight, accel_gate, adapt_cap, cam_floor2,
-                   cam_gate, cam_n_est, counts, updates, k, t_now, last_cam, M3, V3, C9, K9, cam_rej, cam_i, level):
+                   cam_gate, cam_n_est, counts, updates, k, t_now, last_cam, M3, V3, C9, K9, cam_rej, cam_i):
     """Every measurement that waited (zero rate, gravity, camera tilt), applied now that no flow pair
     is open; ``counts`` (zero rate, gravity used, camera used, camera rejected) and ``updates[k]`` are
     updated in place, and R, b, P, and ``cam_rej[cam_i]`` set where the gate refuses the camera
     event. Returns the time of the last camera tilt update."""
     if pend_acc or pend_zr:
         used = _apply_pending(R, b, P, pend_zr, pend_w, zr_var, pend_acc, pend_f, R_pend, accel_sigma, H,
-                              tilt_floor2, adapt, adapt_on, adapt_weight, accel_gate, adapt_cap, M3, V3, C9, K9, level)
+                              tilt_floor2, adapt, adapt_on, adapt_weight, accel_gate, adapt_cap, M3, V3, C9, K9)
         counts[0] += pend_zr
         counts[1] += used
         updates[k] |= (1 if used else 0) | (4 if pend_zr else 0)
     if pend_cam:
-        used, d2 = _apply_camera_tilt(R, b, P, cam_f, cam_C, R_pend_cam, H, cam_floor2, cam_gate, cam_n_est, level)
+        used, d2 = _apply_camera_tilt(R, b, P, cam_f, cam_C, R_pend_cam, H, cam_floor2, cam_gate, cam_n_est)
         counts[2] += used
         counts[3] += not used
         if not used:
@@ -756,7 +723,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
          flow_scale_error, flow_floor, recover_after, recover_bias, still, q_white, tilt_floor2,
          adapt_on, adapt_w_accel, adapt_w_flow, accel_gate, accel_change_gate, adapt_cap, n_long, change_gate_long,
          long_span_s,
-         cam_t, cam_up, cam_cov, cam_floor2, cam_gate, cam_hold_ns, tilt_rate_gate, cam_n_est, level, burst_decay,
+         cam_t, cam_up, cam_cov, cam_floor2, cam_gate, cam_hold_ns, tilt_rate_gate, cam_n_est, burst_decay,
          Rs, bs, Ps, bas, cam_rej):
     """``Rs`` (n, 3, 3), ``bs`` (n, 3), ``Ps`` (n, 6, 6), ``bas`` (n, 3), ``cam_rej`` (camera events,
     bool: the ones the gate refused): the outputs, allocated by the caller (run_filter) and every row
@@ -932,7 +899,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
                 last_cam = _apply_waiting(
                     R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend, pend_cam, cam_f, cam_C,
                     R_pend_cam, pend_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate, adapt_cap,
-                    cam_floor2, cam_gate, cam_n_est, counts, updates, k + 1, t_evt, last_cam, GM3, GV3, GC9, GK9, cam_rej, pend_ci, level)
+                    cam_floor2, cam_gate, cam_n_est, counts, updates, k + 1, t_evt, last_cam, GM3, GV3, GC9, GK9, cam_rej, pend_ci)
                 pend_acc = pend_zr = pend_cam = False
             else:
                 R_clone[:, :] = R
@@ -1037,7 +1004,7 @@ def _run(t_ns, gyro, accel, R0, b0, P0, q_ang, q_bias, q_abias, flow_t0, flow_t1
             last_cam = _apply_waiting(
                 R, b, P, pend_zr, pend_w, pend_zr_var, pend_acc, pend_f, R_pend, pend_cam, cam_f, cam_C, R_pend_cam,
                 pend_sigma, H, tilt_floor2, adapt_acc, adapt_on, adapt_w_accel, accel_gate, adapt_cap, cam_floor2,
-                cam_gate, cam_n_est, counts, updates, k + 1, tb, last_cam, GM3, GV3, GC9, GK9, cam_rej, pend_ci, level)
+                cam_gate, cam_n_est, counts, updates, k + 1, tb, last_cam, GM3, GV3, GC9, GK9, cam_rej, pend_ci)
             pend_acc = pend_zr = pend_cam = False
         for r in range(3):
             for c in range(3):
@@ -1143,7 +1110,6 @@ def run_filter(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, R0: np.nda
         np.ascontiguousarray(cam[2], dtype=np.float64), float(config.camera_tilt_floor_rad**2),
         float(config.camera_tilt_gate), int(config.camera_supersedes_gravity_s * 1e9),
         bool(config.gate_tilt_rate_only), 6 if config.camera_tilt_considers_accel_bias else 9,
-        not config.vertical_moves_heading,
         float(np.exp(-config.accel_window_s / config.accel_burst_s)) if config.accel_burst_s > 0 else 0.0,
         # numpy's np.empty, not numba's: numpy asks for transparent huge pages on large arrays, and the
         # covariance stack's first touch cost 5000 page faults (~12 ms, a tenth of the filter's time

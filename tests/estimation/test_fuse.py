@@ -364,41 +364,6 @@ def test_the_camera_tilt_update_leaves_the_accelerometer_bias_alone():
     np.testing.assert_allclose(b3, b1, atol=1e-15)
 
 
-
-def test_a_vertical_update_turns_no_heading_and_its_covariance_follows_the_gain_used():
-    """A gravity window on a tilted body whose heading is correlated with its tilt: the optimal gain
-    would turn the heading, the level one corrects roll, pitch and the biases only, and the
-    covariance is Joseph's for that gain (positive definite, smaller than the prior)."""
-    from pipeline.estimation.eskf import _apply_estimating, _vertical_measurement
-    from pipeline.so3 import matrix_to_rotvec, rotvec_to_matrix
-
-    rng = np.random.default_rng(5)
-    R = rotvec_to_matrix(np.radians([12.0, -7.0, 40.0]))
-    M = rng.normal(size=(9, 9)) * 1e-3
-    P = M @ M.T + np.eye(9) * 1e-6
-    H = np.zeros((3, 9))
-    seen = rotvec_to_matrix(np.radians([0.3, -0.2, 0.0])) @ R[2]  # world up seen 0.36 deg off
-    _, fb, h = _vertical_measurement(R, R, seen, H)
-    y = fb - h
-    C = P @ H.T
-    Sy = H @ C + np.eye(3) * 1e-5
-    up = R[2]  # world up in body axes
-    R_opt, b_opt, P_opt = R.copy(), np.zeros(6), P.copy()
-    R_lvl, b_lvl, P_lvl = R.copy(), np.zeros(6), P.copy()
-    assert _apply_estimating(R_opt, b_opt, P_opt, y, C, Sy, 1e9, 9)[0]
-    assert _apply_estimating(R_lvl, b_lvl, P_lvl, y, C, Sy, 1e9, 9, True)[0]
-
-    d_opt, d_lvl = matrix_to_rotvec(R.T @ R_opt), matrix_to_rotvec(R.T @ R_lvl)
-    assert abs(d_opt @ up) > 1e-5  # the optimal gain turns the heading here
-    assert abs(d_lvl @ up) < 1e-12
-    K = C @ np.linalg.inv(Sy)
-    K[0:3] -= np.outer(up, up @ K[0:3])
-    np.testing.assert_allclose(d_lvl, K[0:3] @ y, rtol=1e-6, atol=1e-12)
-    np.testing.assert_allclose(b_lvl, K[3:9] @ y, rtol=1e-9, atol=1e-15)
-    IKH = np.eye(9) - K @ H
-    joseph = IKH @ P @ IKH.T + K @ (Sy - H @ C) @ K.T
-    np.testing.assert_allclose(P_lvl, joseph, atol=1e-15)
-    assert np.linalg.eigvalsh(P_lvl).min() > 0 and np.trace(P_lvl) < np.trace(P)
 def test_the_cameras_vertical_finds_the_accelerometer_bias_where_accelerations_mislead_gravity(monkeypatch):
     """A multirotor in a gusty wind (rotor drag): gravity's estimate of the accelerometer bias carries
     the accelerations' mean; the camera's vertical carried back to the still start by the flow does not."""
