@@ -381,7 +381,7 @@ def accel_bias_from_flight(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray
 
 
 CAMERA_BIAS_MIN_UPDATES = 20  # camera tilt updates a camera-only pass needs for its vertical to count
-CAMERA_BIAS_WINDOW_S = 60.0  # of ground normals each end's camera-only passes reach into the flight [s]
+CAMERA_BIAS_WINDOW_S = 60.0  # of ground normals the still start's camera-only passes reach into the flight [s]
 # Correlation time given to the gravity windows per unit of the gravity pass's widening (its
 # disagreement with the camera beyond their covariances, disagreement_scale - 1) [s]. Measured on the
 # dynamics flights (seeds 1-6): the widening is 1.0 on every coupled and independent flight, the demo,
@@ -449,73 +449,112 @@ def _flow_within(flow: dict, t_lo: int, t_hi: int) -> dict:
     return out
 
 
+def _camera_only_config(config: FilterConfig) -> FilterConfig:
+    """The filter without gravity: flow, zero-rate updates and the ground plane's normals only."""
+    return dataclasses.replace(config, use_accel=False, estimate_accel_bias=False)
+
+
+def _has_camera_vertical(flow: dict | None, config: FilterConfig) -> bool:
+    up_t = None if flow is None else flow.get("up_t_ns")
+    return up_t is not None and up_t.size >= CAMERA_BIAS_MIN_UPDATES and config.use_camera_tilt
+
+
 def accel_bias_from_camera(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, su: FilterSetup,
                            config: FilterConfig, flow: dict | None) -> tuple[np.ndarray, np.ndarray] | None:
-    """The accelerometer bias (3,) [m/s^2, body] and its covariance (3, 3) from the camera's vertical:
-    the filter run without gravity (flow, zero-rate and the ground plane's normal only) gives roll and
-    pitch at the still start and at a still end that no accelerometer reading has touched; there the
-    specific force is R^T e_z g + b_a, so b_a = mean(f - R^T e_z g). The start's attitude comes from a
-    forward and then a backward pass over the flight up to CAMERA_BIAS_WINDOW_S past its first ground
-    normal; a still end's from a backward pass from it (levelled by gravity, 2 deg) over the flight's
-    last CAMERA_BIAS_WINDOW_S of normals, then forward again: so the cost does not grow with the
-    flight. Where the two windows overlap, the forward pass runs over the whole flight and gives the
-    end as well. The two ends are averaged; the covariance is the start's tilt covariance mapped to specific
-    force (g^2 [u]x P [u]x^T), plus ACCEL_BIAS_VERTICAL_SD along the vertical. None without a still
-    start or with fewer than CAMERA_BIAS_MIN_UPDATES camera tilt updates at the start.
+    """The accelerometer bias (3,) [m/s^2, body] and its covariance (3, 3) from the camera's vertical
+    at the still start, for a record that does not end motionless (one that does has the better
+    :func:`accel_bias_from_net_velocity`): the filter run without gravity (flow, zero-rate and the
+    ground plane's normal only), forward over the flight up to CAMERA_BIAS_WINDOW_S past its first
+    ground normal and back, gives roll and pitch at the still start that no accelerometer reading has
+    touched; there the specific force is R^T e_z g + b_a, so b_a = mean(f - R^T e_z g). The
+    covariance is the start's tilt covariance mapped to specific force (g^2 [u]x P [u]x^T), plus
+    ACCEL_BIAS_VERTICAL_SD along the vertical. None without a still start or with fewer than
+    CAMERA_BIAS_MIN_UPDATES camera tilt updates.
 
     Why: the first pass (accel_bias_from_flight) learns the bias from gravity updates, which carry
     every acceleration that passes the gates; a multirotor wandering in gusts for 150 s leaves a mean
     of a few hundredths of m/s^2 there (0.04 / 0.06 m/s^2 on a simulated drag-and-wind flight, 0.4 deg
-    of tilt at both ends). The camera's vertical has errors of its own (the climb and descent, where
-    the flow is poor, lie between the normals and the ends), independent of those: estimate_all
-    combines the two by their covariances. Like the camera's tilt updates, it takes the ground for
-    level: a slope the flow's plane checks let through goes into the bias."""
-    if flow is None or su.init.static_s <= 0 or not (config.use_accel and config.estimate_accel_bias):
+    of tilt at both ends). The camera's vertical has errors of its own (the climb, where the flow is
+    poor, lies between the normals and the start), independent of those: estimate_all combines the
+    two by their covariances. Like the camera's tilt updates, it takes the ground for level: a slope
+    the flow's plane checks let through goes into the bias."""
+    if su.init.static_s <= 0 or not (config.use_accel and config.estimate_accel_bias):
         return None
-    up_t = flow.get("up_t_ns")
-    if up_t is None or up_t.size < CAMERA_BIAS_MIN_UPDATES or not config.use_camera_tilt:
+    if not _has_camera_vertical(flow, config):
         return None
-    cfg = dataclasses.replace(config, use_accel=False, estimate_accel_bias=False)
-    n = t_ns.size
-    window = int(CAMERA_BIAS_WINDOW_S * 1e9)
-    up = np.array([0.0, 0.0, 1.0])
-    # The still start: forward, then backward from the forward's end; over the whole flight where the
-    # two ends' windows overlap (a short flight: the same passes, half the work).
-    k_s = min(int(np.searchsorted(t_ns, up_t.min() + window)) + 1, n)
-    k_e = max(int(np.searchsorted(t_ns, up_t.max() - window)) - 1, 0)
-    if k_e <= k_s:
-        k_s = n
-    fl_s = _flow_within(flow, t_ns[0], t_ns[k_s - 1])
-    fwd = run_filter(t_ns[:k_s], gyro[:k_s], accel[:k_s], su.init.R0, su.init.bias, su.P0, su.noise, cfg, fl_s,
-                     su.still[:k_s])
+    cfg = _camera_only_config(config)
+    # The flight up to a window past the first normal; all of it where the normals span less than two
+    # windows (the cost then is bounded anyway).
+    window, up_t = int(CAMERA_BIAS_WINDOW_S * 1e9), flow["up_t_ns"]
+    k = t_ns.size if up_t.max() - up_t.min() <= 2 * window else int(np.searchsorted(t_ns, up_t.min() + window)) + 1
+    fl = _flow_within(flow, t_ns[0], t_ns[k - 1])
+    fwd = run_filter(t_ns[:k], gyro[:k], accel[:k], su.init.R0, su.init.bias, su.P0, su.noise, cfg, fl, su.still[:k])
     if fwd.camera_tilt_used < CAMERA_BIAS_MIN_UPDATES:
         return None
-    bwd = run_backward(t_ns[:k_s], gyro[:k_s], accel[:k_s], fwd.R[-1].copy(), fwd.bias[-1].copy(),
-                       fwd.covariance(-1)[:6, :6].copy(), su.noise, cfg, fl_s, su.still[:k_s])
+    bwd = run_backward(t_ns[:k], gyro[:k], accel[:k], fwd.R[-1].copy(), fwd.bias[-1].copy(),
+                       fwd.covariance(-1)[:6, :6].copy(), su.noise, cfg, fl, su.still[:k])
     seg0 = su.segs[0]
-    ends = [(accel[seg0.start:seg0.stop], bwd.R[seg0.start:seg0.stop])]  # (specific force, attitude) at rest
-    last = su.segs[-1]
-    if len(su.segs) > 1 and last.stop >= n:
-        if k_s >= n:
-            ends.append((accel[last.start:last.stop], fwd.R[last.start:last.stop]))  # one window: the whole flight
-        else:
-            # The still end: backward from it over the last minute of normals, then forward to it.
-            fl_e = _flow_within(flow, t_ns[k_e], t_ns[-1])
-            f_end = accel[last.start:last.stop].mean(axis=0)
-            R_end = shortest_arc(up, f_end / np.linalg.norm(f_end))
-            P_end = np.zeros((6, 6))
-            P_end[0:3, 0:3] = np.diag([np.radians(2.0) ** 2] * 2 + [np.radians(1.0) ** 2])  # level: body ~ world
-            P_end[3:6, 3:6] = np.eye(3) * max(su.noise.bias_instability, 1e-4) ** 2
-            back = run_backward(t_ns[k_e:], gyro[k_e:], accel[k_e:], R_end, gyro[last.start:last.stop].mean(axis=0),
-                                P_end, su.noise, cfg, fl_e, su.still[k_e:])
-            fwd_e = run_filter(t_ns[k_e:], gyro[k_e:], accel[k_e:], back.R[0].copy(), back.bias[0].copy(),
-                               back.covariance(0)[:6, :6].copy(), su.noise, cfg, fl_e, su.still[k_e:])
-            ends.append((accel[last.start:last.stop], fwd_e.R[last.start - k_e:last.stop - k_e]))
-    b = np.mean([(f - GRAVITY * R[:, 2, :]).mean(axis=0) for f, R in ends], axis=0)  # R[:, 2, :] = R^T e_z
-    up_b = bwd.R[seg0.start].T @ up
+    R = bwd.R[seg0.start:seg0.stop]
+    b = (accel[seg0.start:seg0.stop] - GRAVITY * R[:, 2, :]).mean(axis=0)  # R[:, 2, :] = R^T e_z
+    up_b = bwd.R[seg0.start].T @ np.array([0.0, 0.0, 1.0])
     ux = skew(up_b)
     P = GRAVITY**2 * ux @ bwd.covariance(seg0.start)[0:3, 0:3] @ ux.T + np.outer(up_b, up_b) * ACCEL_BIAS_VERTICAL_SD**2
     return b, P
+
+
+def accel_bias_from_net_velocity(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, su: FilterSetup,
+                                 config: FilterConfig, flow: dict | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """The accelerometer bias (3,) [m/s^2, body] and its covariance (3, 3) from a record that starts
+    and ends motionless: between the middles of the first and last motionless segments the velocity
+    changes by nothing, so with the attitude R(t) the specific force integrates to gravity,
+
+        int R (f - b_a) dt = delta v + g T e_z = g T e_z,   b_a = Rbar^-1 (mean_t(R f) - g e_z),
+
+    Rbar the attitude's time mean (the strapdown velocity equation, Titterton & Weston, Strapdown
+    Inertial Navigation Technology, 2nd ed., 2004, eq. 3.60, integrated from rest to rest: the
+    principle of zero-velocity updates). R is the camera's: the filter without gravity (flow,
+    zero-rate, the ground plane's normals) forward over the whole record, backward from its end,
+    combined (smoother.combine_two_filters). Every acceleration integrates out, however long it
+    lasts (rotor drag in gusts, a figure-eight, a bank), which misleads every estimate from
+    gravity's windows; what is left is the camera attitude's tilt error averaged over the flight,
+    where accel_bias_from_camera has it at one instant at the start (after the climb, where the flow
+    is poorest). Covariance: that tilt error's, bounded by the mean of the per-sample tilt
+    covariances (the variance of a mean of correlated errors is at most the mean variance), times
+    g^2 across the vertical, ACCEL_BIAS_VERTICAL_SD^2 along it, mapped by Rbar^-1. None without a
+    still start and end or with fewer than CAMERA_BIAS_MIN_UPDATES camera tilt updates.
+
+    Measured against the simulator's bias on six flights (drag_wind 12/17/20/41/42, coupled 12):
+    0.013-0.036 m/s^2 of error across the vertical, against 0.014-0.070 for the camera's vertical at
+    the ends and 0.014-0.11 for gravity's pass; with the truth's attitude 0.004-0.01."""
+    segs = su.segs
+    if su.init.static_s <= 0 or len(segs) < 2 or segs[-1].stop < t_ns.size:
+        return None
+    if not (config.use_accel and config.estimate_accel_bias and _has_camera_vertical(flow, config)):
+        return None
+    cfg = _camera_only_config(config)
+    fwd = run_filter(t_ns, gyro, accel, su.init.R0, su.init.bias, su.P0, su.noise, cfg, flow, su.still)
+    if fwd.camera_tilt_used < CAMERA_BIAS_MIN_UPDATES:
+        return None
+    bwd = run_backward(t_ns, gyro, accel, fwd.R[-1].copy(), fwd.bias[-1].copy(), fwd.covariance(-1)[:6, :6].copy(),
+                       su.noise, cfg, flow, su.still)
+    both = combine_two_filters(fwd, bwd)
+    i0, i1 = (segs[0].start + segs[0].stop) // 2, (segs[-1].start + segs[-1].stop) // 2
+    R = np.asarray(both.R[i0:i1 + 1])
+    # Trapezoid weights: a dropped sample leaves a longer interval, not a missing one.
+    dt = np.diff(t_ns[i0:i1 + 1]).astype(np.float64)
+    w = np.zeros(R.shape[0])
+    w[:-1] += 0.5 * dt
+    w[1:] += 0.5 * dt
+    w /= w.sum()
+    R_mean = np.einsum("n,nij->ij", w, R)
+    f_world = np.einsum("n,nij,nj->i", w, R, accel[i0:i1 + 1])
+    b = np.linalg.solve(R_mean, f_world - GRAVITY * np.array([0.0, 0.0, 1.0]))
+    P_tilt = np.einsum("n,nij,njk,nlk->il", w, R, both.covariances(slice(0, 3))[i0:i1 + 1], R)  # world axes
+    ez = skew(np.array([0.0, 0.0, 1.0]))
+    P_f = GRAVITY**2 * ez @ P_tilt @ ez.T + np.diag([0.0, 0.0, ACCEL_BIAS_VERTICAL_SD**2])
+    Ri = np.linalg.inv(R_mean)
+    P = Ri @ P_f @ Ri.T
+    return b, 0.5 * (P + P.T)
 
 
 SPIN_BLOCK_S = 0.5  # the block means accel_bias_from_spin fits [s]
@@ -657,10 +696,15 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
             cfg = dataclasses.replace(cfg, flow_scale_error_axes=tuple(float(v) for v in np.where(
                 gs.applied, np.maximum(gs.residual_sigma, SCALE_RESIDUAL_FLOOR), cfg.flow_scale_error)))
         # Offline, the forward filter starts from the accelerometer bias the flight's first turns found,
-        # the camera's vertical at its ends gives and a turn about the vertical in a hover gives
-        # (re-levelled with it): its prior twice their covariance, as those data are used again.
+        # the camera's attitude gives (from rest to rest the specific force integrates to gravity; without
+        # a motionless end, the camera's vertical at the still start) and a turn about the vertical in a
+        # hover gives (re-levelled with it): its prior twice their covariance, as those data are used again.
         found = accel_bias_from_flight(t_ns, gyro_f, accel, su, cfg, flow)
-        from_camera = accel_bias_from_camera(t_ns, gyro_f, accel, su, cfg, flow)
+        from_camera = accel_bias_from_net_velocity(t_ns, gyro_f, accel, su, cfg, flow)
+        camera_source = "net velocity" if from_camera is not None else None
+        if from_camera is None:
+            from_camera = accel_bias_from_camera(t_ns, gyro_f, accel, su, cfg, flow)
+            camera_source = "still start's vertical" if from_camera is not None else None
         R0_f, ba0, P_ba0, widened = init.R0, None, None, None
         if found is not None or from_camera is not None:
             if found is None:
@@ -668,8 +712,8 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
             elif from_camera is None:
                 ba0, P_ba = found[0], found[1]
             else:
-                # The gravity updates' estimate and the camera's vertical's, whose errors come from
-                # different things (accelerations; the flow's gaps near the ground). Gravity's is
+                # The gravity updates' estimate and the camera's, whose errors come from
+                # different things (accelerations; the camera attitude's tilt error). Gravity's is
                 # widened where the two disagree: rotor drag in gusts passes every gate and put
                 # 2-3 sigma into it on drag_wind flights (0.06-0.14 m/s^2), never the camera's.
                 widened = disagreement_scale((found[0], found[1]), from_camera)
@@ -738,6 +782,9 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                 "start": [round(float(v), 4) for v in res.accel_bias[0]],
                 "start_from_first_s": None if found is None else round(found[2], 1),
                 "start_from_camera_vertical": from_camera is not None,
+                # How the camera's estimate was made: "net velocity" (accel_bias_from_net_velocity),
+                # "still start's vertical" (accel_bias_from_camera) or None.
+                "start_from_camera_by": camera_source,
                 # The turns in a hover (accel_bias_from_spin): blocks used, its x, y and widening, or None.
                 "start_from_turns": None if spin is None else {
                     "blocks": spin[2], "seconds": round(spin[2] * SPIN_BLOCK_S, 1),
