@@ -511,7 +511,7 @@ def accel_bias_from_net_velocity(t_ns: np.ndarray, gyro: np.ndarray, accel: np.n
         int R (f - b_a) dt = delta v + g T e_z = g T e_z,   b_a = Rbar^-1 (mean_t(R f) - g e_z),
 
     Rbar the attitude's time mean (the strapdown velocity equation, Titterton & Weston, Strapdown
-    Inertial Navigation Technology, 2nd ed., 2004, eq. 3.60, integrated from rest to rest: the
+    Inertial Navigation Technology, 2nd ed., 2004, integrated from rest to rest: the
     principle of zero-velocity updates). R is the camera's: the filter without gravity (flow,
     zero-rate, the ground plane's normals) forward over the whole record, backward from its end,
     combined (smoother.combine_two_filters). Every acceleration integrates out, however long it
