@@ -505,16 +505,16 @@ def accel_bias_from_camera(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray
 def accel_bias_from_net_velocity(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, su: FilterSetup,
                                  config: FilterConfig, flow: dict | None) -> tuple[np.ndarray, np.ndarray] | None:
     """The accelerometer bias (3,) [m/s^2, body] and its covariance (3, 3) from a record that starts
-    and ends motionless: between the middles of the first and last motionless segments the velocity
-    changes by nothing, so with the attitude R(t) the specific force integrates to gravity,
+    and ends motionless: from the still start to the still end the velocity changes by nothing, so
+    with the attitude R(t) the specific force integrates to gravity,
 
         int R (f - b_a) dt = delta v + g T e_z = g T e_z,   b_a = Rbar^-1 (mean_t(R f) - g e_z),
 
     Rbar the attitude's time mean (the strapdown velocity equation, Titterton & Weston, Strapdown
-    Inertial Navigation Technology, 2nd ed., 2004, integrated from rest to rest: the
-    principle of zero-velocity updates). R is the camera's: the filter without gravity (flow,
-    zero-rate, the ground plane's normals) forward over the whole record, backward from its end,
-    combined (smoother.combine_two_filters). Every acceleration integrates out, however long it
+    Inertial Navigation Technology, 2nd ed., 2004, integrated from rest to rest: the principle of
+    zero-velocity updates). R is the camera's: the filter without gravity (flow, zero-rate, the
+    ground plane's normals) forward over the whole record, backward from its end, combined
+    (smoother.combine_two_filters). Every acceleration integrates out, however long it
     lasts (rotor drag in gusts, a figure-eight, a bank), which misleads every estimate from
     gravity's windows; what is left is the camera attitude's tilt error averaged over the flight,
     where accel_bias_from_camera has it at one instant at the start (after the climb, where the flow
@@ -524,8 +524,11 @@ def accel_bias_from_net_velocity(t_ns: np.ndarray, gyro: np.ndarray, accel: np.n
     still start and end or with fewer than CAMERA_BIAS_MIN_UPDATES camera tilt updates.
 
     Measured against the simulator's bias on six flights (drag_wind 12/17/20/41/42, coupled 12):
-    0.013-0.036 m/s^2 of error across the vertical, against 0.014-0.070 for the camera's vertical at
-    the ends and 0.014-0.11 for gravity's pass; with the truth's attitude 0.004-0.01."""
+    0.010-0.037 m/s^2 of error across the vertical, against 0.014-0.070 for the camera's vertical at
+    the ends and 0.014-0.11 for gravity's pass; with the truth's attitude 0.004-0.01. The covariance
+    is the bound, not a fit: on 30 flights the errors are 0.53 of its sigma (a variance at half of
+    it met the quarter of gyro integration on two more of 40 runs, and put the smoother above the
+    forward filter on one more: not used)."""
     segs = su.segs
     if su.init.static_s <= 0 or len(segs) < 2 or segs[-1].stop < t_ns.size:
         return None
@@ -538,7 +541,11 @@ def accel_bias_from_net_velocity(t_ns: np.ndarray, gyro: np.ndarray, accel: np.n
     bwd = run_backward(t_ns, gyro, accel, fwd.R[-1].copy(), fwd.bias[-1].copy(), fwd.covariance(-1)[:6, :6].copy(),
                        su.noise, cfg, flow, su.still)
     both = combine_two_filters(fwd, bwd)
-    i0, i1 = (segs[0].start + segs[0].stop) // 2, (segs[-1].start + segs[-1].stop) // 2
+    # From the still start's last sample to the still end's first: the velocity is zero all through a
+    # motionless segment, so any instant of it would do, and the camera-only attitude is poorest there
+    # (farthest from the ground's normals). Error across the vertical on 30 simulated flights, rms:
+    # 0.0218 m/s^2, against 0.0253 from the segments' middles.
+    i0, i1 = segs[0].stop - 1, segs[-1].start
     R = np.asarray(both.R[i0:i1 + 1])
     # Trapezoid weights: a dropped sample leaves a longer interval, not a missing one.
     dt = np.diff(t_ns[i0:i1 + 1]).astype(np.float64)

@@ -430,7 +430,7 @@ def test_from_rest_to_rest_the_specific_force_integrates_to_gravity_and_gives_th
     """The same gusty flight, landed: between the still start and the still end the velocity changes
     by nothing, so with the camera's attitude (no gravity in it) the mean of R f is g e_z + Rbar b_a.
     The rotor drag integrates out however long it lasts; the camera's vertical at the still start
-    alone is poorer (seeds 2-4: 0.038 / 0.006 / 0.014 m/s^2 against 0.017 / 0.008 / 0.013)."""
+    alone is poorer (seeds 2-4: 0.038 / 0.006 / 0.014 m/s^2 against 0.016 / 0.009 / 0.014)."""
     from pipeline.estimation.fuse import accel_bias_from_net_velocity, filter_setup
     from pipeline.so3 import quat_from_matrix
 
