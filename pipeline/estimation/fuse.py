@@ -520,8 +520,11 @@ def accel_bias_from_net_velocity(t_ns: np.ndarray, gyro: np.ndarray, accel: np.n
     where accel_bias_from_camera has it at one instant at the start (after the climb, where the flow
     is poorest). Covariance: that tilt error's, bounded by the mean of the per-sample tilt
     covariances (the variance of a mean of correlated errors is at most the mean variance), times
-    g^2 across the vertical, ACCEL_BIAS_VERTICAL_SD^2 along it, mapped by Rbar^-1. None without a
-    still start and end or with fewer than CAMERA_BIAS_MIN_UPDATES camera tilt updates.
+    g^2 across the vertical, ACCEL_BIAS_VERTICAL_SD^2 along it, mapped by Rbar^-1: a flight whose
+    headings average out (Rbar small across the vertical: the bias turned through every heading
+    integrates out with the accelerations) gets a loose estimate (the demo: sigma 0.19 m/s^2, Rbar's
+    horizontal singular values 0.16; the drag_wind flights ~0.7). None without a still start and end
+    or with fewer than CAMERA_BIAS_MIN_UPDATES camera tilt updates.
 
     Measured against the simulator's bias on six flights (drag_wind 12/17/20/41/42, coupled 12):
     0.010-0.037 m/s^2 of error across the vertical, against 0.014-0.070 for the camera's vertical at
