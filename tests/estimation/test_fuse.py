@@ -435,7 +435,6 @@ def test_from_rest_to_rest_the_specific_force_integrates_to_gravity_and_gives_th
     from pipeline.so3 import quat_from_matrix
 
     bias = np.array([0.08, -0.06, 0.03])
-    errors = []
     for seed in (2, 3, 4):
         plan, t, t_ns, R_true, gyro, accel, flow, cam = _windy_flight_with_camera(seed, bias)
         su = filter_setup(t_ns, gyro, accel, GyroNoise(2e-4, 1e-5), quat_from_matrix(R_true[0]))
@@ -443,8 +442,7 @@ def test_from_rest_to_rest_the_specific_force_integrates_to_gravity_and_gives_th
         b, P = accel_bias_from_net_velocity(t_ns, gyro, accel, su, FilterConfig(), cam)
         sigma = np.sqrt(np.diag(P))
         print(seed, b - bias, sigma)
-        errors.append(np.linalg.norm((b - bias)[:2]))
-        assert errors[-1] < 0.25 * np.linalg.norm(bias[:2])  # 0.1 m/s^2 across the vertical
+        assert np.linalg.norm((b - bias)[:2]) < 0.25 * np.linalg.norm(bias[:2])  # 0.1 m/s^2 across the vertical
         assert abs(b[2] - bias[2]) < 0.01
         assert np.all(np.abs(b - bias) < 3.0 * sigma)
         assert sigma[0] < 0.015 and sigma[1] < 0.015  # the whole flight's attitude, not one instant's
