@@ -23,7 +23,8 @@ from pipeline.vision.gyro_prior import GyroAttitude, TiltPrior, initial_tilt, st
 from stages.common import file_digest, flight_key, flight_logs, is_current, load_params, prune, run_flights, run_stage, write_key
 
 FLOW_UNITS = {"t0_ns": "ns", "t1_ns": "ns", "rx": "rad", "ry": "rad", "rz": "rad", "residual_px": "px",
-              "gyro_disagreement_deg": "deg", **{f"cov_{a}{b}": "rad^2" for a in "xyz" for b in "xyz"}}
+              "gyro_disagreement_deg": "deg", **{f"cov_{a}{b}": "rad^2" for a in "xyz" for b in "xyz"},
+              **{f"normal_{a}": "1" for a in "xyz"}, **{f"dr_dn_{a}{b}": "rad" for a in "xyz" for b in "xyz"}}
 KEYFRAME_UNITS = FLOW_UNITS | {"up_x": "1", "up_y": "1", "up_z": "1", "parallax": "1",
                                **{f"up_cov_{a}{b}": "rad^2" for a in "xyz" for b in "xyz"}}
 
@@ -173,6 +174,10 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
              "method": res.method, "ok": res.ok,
              "axial_ok": res.axial_ok, "reason": res.reason,
              "gyro_disagreement_deg": res.gyro_disagreement_deg, "flattened": res.flattened}
+    for i, a_ in enumerate("xyz"):
+        cols[f"normal_{a_}"] = res.normal_prior[:, i]
+        for j, b_ in enumerate("xyz"):
+            cols[f"dr_dn_{a_}{b_}"] = res.normal_sensitivity[:, i, j]
 
     summary = {
         "pairs": int(res.ok.size), "ok": int(res.ok.sum()),

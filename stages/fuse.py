@@ -57,6 +57,9 @@ def flow_measurements(table: pa.Table) -> dict:
     out = {"t0_ns": fl["t0_ns"].to_numpy(), "t1_ns": fl["t1_ns"].to_numpy(), "rotvec": fl[["rx", "ry", "rz"]].to_numpy(),
            "cov": fl[[f"cov_{i}{j}" for i in "xyz" for j in "xyz"]].to_numpy().reshape(-1, 3, 3),
            "ok": fl["ok"].to_numpy(dtype=bool) | axial, "axial_ok": axial}
+    if "dr_dn_zz" in fl:  # written since session 27
+        out["normal_prior"] = fl[[f"normal_{a}" for a in "xyz"]].to_numpy()
+        out["normal_sensitivity"] = fl[[f"dr_dn_{a}{b}" for a in "xyz" for b in "xyz"]].to_numpy().reshape(-1, 3, 3)
     meta = json.loads((table.schema.metadata or {}).get(b"flightfuse", b"{}"))
     if meta.get("optical_axis_body") is not None:
         out["optical_axis_body"] = np.asarray(meta["optical_axis_body"], dtype=float)

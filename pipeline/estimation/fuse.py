@@ -439,6 +439,26 @@ def gravity_residual_correlation(t_ns: np.ndarray, accel: np.ndarray, res, still
     return float((z[:-L] * z[L:]).sum() / pair.sum() / ((z**2).sum() / m.sum()))
 
 
+def normal_corrected_flow(flow: dict, t_ns: np.ndarray, R: np.ndarray) -> dict:
+    """The flow pairs re-linearised about the vertical of the attitudes ``R`` (n, 3, 3, body to world at
+    ``t_ns``): r + (d r / d n) (down_b - n_prior), where the flow stage's fit recorded the ground normal
+    it assumed (its own AHRS's, flow.parquet normal_*) and the rotation's sensitivity to it (dr_dn_*).
+    A frame pair barely sees the plane's normal, so the fit holds it near that prior, and a tilt error
+    there leaks into the rotation in proportion to the translation: across the optical axis in climbs
+    and descents (the zoom t_z/d times the error: 2 % a frame and 0.5 deg give 0.01 deg a pair, the
+    same way all through the climb, which a filter takes for gyro bias and, in the yaw spin after it,
+    turns into heading), a little about it in forward flight. The flow dict unchanged where the flow
+    has no sensitivities."""
+    S, n0 = flow.get("normal_sensitivity"), flow.get("normal_prior")
+    if S is None or n0 is None:
+        return flow
+    k = np.clip(np.searchsorted(t_ns, flow["t0_ns"]), 0, t_ns.size - 1)
+    down = -R[k, 2, :]  # R^T (0, 0, -1): down in the body frame
+    # Pairs that held no normal have S = 0 and a NaN prior: no step.
+    d = np.where(np.isfinite(n0).all(axis=1)[:, None], down - n0, 0.0)
+    return flow | {"rotvec": flow["rotvec"] + np.einsum("nij,nj->ni", S, d)}
+
+
 def _flow_within(flow: dict, t_lo: int, t_hi: int) -> dict:
     """The flow pairs and camera tilt events that lie inside [t_lo, t_hi] [ns]."""
     m = (flow["t0_ns"] >= t_lo) & (flow["t1_ns"] <= t_hi)
@@ -775,6 +795,22 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
             cfg = dataclasses.replace(cfg, accel_burst_s=BURST_S_PER_RHO * (rho - GRAVITY_WHITE_RHO))
             burst_from = "correlation"
             res, bwd = passes(cfg)
+        if flow.get("normal_sensitivity") is not None:
+            # The flow pairs re-linearised about these passes' smoothed vertical, better than the flow
+            # stage's AHRS prior (gravity in motion carries the accelerations; keyframe normals only
+            # every 0.25 s in the survey), and both passes run again. Offline, as the priors above: the
+            # forward pass then stands on pairs corrected with the whole record's vertical.
+            rotvec_before = flow["rotvec"]
+            flow = normal_corrected_flow(
+                flow, t_ns, res.R if bwd is None else combine_two_filters(res, bwd, cfg.accel_tilt_floor_rad).R)
+            step = flow["rotvec"] - rotvec_before
+            relinearised = {"about": "forward vertical" if bwd is None else "smoothed vertical",
+                            "pairs": int(np.isfinite(flow["normal_prior"]).all(axis=1).sum()),
+                            "rms_deg": [round(float(v), 5) for v in np.degrees(np.sqrt((step**2).mean(axis=0)))],
+                            "frame": "body (FLU)"}
+            res, bwd = passes(cfg)
+        else:
+            relinearised = None
         out["fused"] = _entry(res)
         info["fused_updates"] = res.updates  # per sample, bit flags (FilterOutput.updates); not JSON
         info["fused"] = {"flow_used": res.flow_used, "flow_rejected": res.flow_rejected, "accel_used": res.accel_used,
@@ -785,6 +821,9 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                                               "flow": round(res.flow_noise_scale, 3)},
                          "max_noise_scale": {"accel": round(res.accel_noise_scale_max, 3),
                                              "flow": round(res.flow_noise_scale_max, 3)},
+                         # The flow pairs' step re-linearised about the first passes' vertical, or None
+                         # (a flow.parquet older than session 27 recorded no normal prior).
+                         "flow_relinearised": relinearised,
                          # What the filter took the gyro's white noise to be at rest and in motion.
                          "gyro_white_rad_s_sqrt_hz": {"at_rest": noise.white, "in_motion": noise.white_moving}}
         if res.accel_bias is not None and cfg.estimate_accel_bias:

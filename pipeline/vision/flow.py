@@ -133,6 +133,11 @@ class FlowResult:
     # the flight from the flow stage; one per span when each span measured its own).
     flattened: np.ndarray | None = None
     vignetting: list | None = None
+    # The ground's normal each pair's fit took as its prior (body frame at t0, down; NaN where none)
+    # and the rotation vector's sensitivity to it (n, 3, 3), body frame: the fuse stage re-linearises
+    # the pairs about its own vertical (pipeline.estimation.fuse.normal_corrected_flow).
+    normal_prior: np.ndarray | None = None
+    normal_sensitivity: np.ndarray | None = None
 
 
 def _predictor(model: CameraModel, R_c0c1: np.ndarray, u: np.ndarray | None = None,
@@ -518,11 +523,19 @@ def finish_flow(rows: list[tuple[int, int, object]], model: CameraModel, gyro: G
         reason[j] = f"zooming {100 * zoom[j]:.1f} % a frame: used about the optical axis only"
     ok &= ~zooming
     keyframes = _keyframe_table([km for r in rows if len(r) > 3 for km in r[3]], R_bc, shift, gyro, cfg)
+    # r_b = R_bc r_c and n_c = R_bc^T n_b: d r_b / d n_b = R_bc (d r_c / d n_c) R_bc^T.
+    held = [r[2].normal_prior is not None for r in rows]
+    normal_prior = np.array([r[2].normal_prior if h else np.full(3, np.nan) for r, h in zip(rows, held)],
+                            dtype=np.float64).reshape(n, 3) @ R_bc.T
+    sens_c = np.array([r[2].normal_sensitivity if h else np.zeros((3, 3)) for r, h in zip(rows, held)],
+                      dtype=np.float64).reshape(n, 3, 3)
+    normal_sensitivity = R_bc @ sens_c @ R_bc.T
     flattened = np.array([len(r) > 4 and r[4] is not None for r in rows], dtype=bool)
     spans = {tuple(np.round(r[4], 6)) for r in rows if len(r) > 4 and r[4] is not None}
     return FlowResult(t0, t1, rotvec, cov, tracks, inliers, resid, method, ok, reason, float(offset), float(est),
                       float(est_sigma), source, disagreement, axial_ok, keyframes, flattened=flattened,
-                      vignetting=[[float(c) for c in v] for v in sorted(spans)])
+                      vignetting=[[float(c) for c in v] for v in sorted(spans)], normal_prior=normal_prior,
+                      normal_sensitivity=normal_sensitivity)
 
 
 def gyro_disagreement_deg(gyro: GyroAttitude | None, t0: np.ndarray, t1: np.ndarray, rotvec: np.ndarray) -> np.ndarray:

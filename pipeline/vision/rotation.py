@@ -34,6 +34,12 @@ class FlowRotation:
     residual_px: float
     method: str  # "homography" | "essential" | "none"
     u: np.ndarray | None = None  # t/d of the planar fit (camera frame at t1), for the next pair's prior
+    # The ground's normal the fit was given as its prior (camera frame at t0, unit, away from the
+    # camera), and how R_c0c1's rotation vector moves per unit change of it (3x3, d r / d n): a
+    # later, better vertical re-linearises the pair without refitting it (pipeline.estimation.fuse.normal_corrected_flow).
+    # None where the fit had no normal prior or held no normal (no translation, essential matrix).
+    normal_prior: np.ndarray | None = None
+    normal_sensitivity: np.ndarray | None = None
 
 
 def _normal_from_angles(a: np.ndarray) -> np.ndarray:
@@ -189,10 +195,12 @@ def _planar_gauss_newton(R10, u, ang, X0, x1, k, iterations, u_prior, u_w, n_pri
 
 
 def refine_planar(R10: np.ndarray, u: np.ndarray, n: np.ndarray, x0: np.ndarray, x1: np.ndarray,
-                  iterations: int = 1, u_prior: tuple[np.ndarray, float] | None = None,
+                  iterations: int = 4, u_prior: tuple[np.ndarray, float] | None = None,
                   pixel_sigma: float = 1e-4, n_prior: tuple[np.ndarray, float] | None = None,
-                  rotation_only: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
-    """Gauss-Newton on (dtheta, u = t/d, normal angles); returns R10, u, n, rotation covariance, rms.
+                  rotation_only: bool = False
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, np.ndarray]:
+    """Gauss-Newton on (dtheta, u = t/d, normal angles); returns R10, u, n, rotation covariance, rms,
+    and R_c0c1's sensitivity to the normal prior (3x3, d r / d n_prior; zeros without one).
 
     The residuals are the projections of q = exp(dtheta) R10 x0 + (n . x0) (u + du) against x1, with
     an analytic Jacobian (the rotation perturbed on the left, as the update applies it; see
@@ -203,14 +211,18 @@ def refine_planar(R10: np.ndarray, u: np.ndarray, n: np.ndarray, x0: np.ndarray,
     alike). ``n_prior`` (n, sigma): the ground's normal in the camera frame; with a short baseline
     the homography barely determines it, and every degree of error in it leaks into the rotation.
     The iterations run in numba (_planar_gauss_newton): in numpy their small-array calls were a
-    seventh of the flow's time."""
+    seventh of the flow's time. Four of them, not one: a single step from a start that itself depends
+    on the normal prior (u for that normal) left the rotation depending on where it started, at
+    0.2 px of noise five times what the prior's linear sensitivity says, so the sensitivity could not
+    re-linearise the pair; after four it does to 1 %, and the flow process is as fast (11-13 s
+    against 11-13 s on a 150-s flight)."""
     k = planar_parameters(u, rotation_only)
     up, uw = (_ZERO3, 0.0) if u_prior is None else (np.asarray(u_prior[0], float), pixel_sigma / u_prior[1])
     npr, nw = (_ZERO3, 0.0) if n_prior is None else (np.asarray(n_prior[0], float), pixel_sigma / n_prior[1])
-    R_new, u_new, n_new, cov_rot, s2 = _planar_fit(np.ascontiguousarray(R10, float), np.asarray(u, float),
-                                                   np.asarray(n, float), np.ascontiguousarray(x0, float),
-                                                   np.ascontiguousarray(x1, float), k, iterations, up, uw, npr, nw)
-    return R_new, u_new, n_new, cov_rot, float(np.sqrt(s2))
+    R_new, u_new, n_new, cov_rot, s2, sens = _planar_fit(np.ascontiguousarray(R10, float), np.asarray(u, float),
+                                                         np.asarray(n, float), np.ascontiguousarray(x0, float),
+                                                         np.ascontiguousarray(x1, float), k, iterations, up, uw, npr, nw)
+    return R_new, u_new, n_new, cov_rot, float(np.sqrt(s2)), sens
 
 
 _ZERO3 = np.zeros(3)
@@ -225,14 +237,26 @@ def _planar_fit(R10, u, n, X0, x1, k, iterations, u_prior, u_w, n_prior, n_w):
     ang = np.array([np.arccos(min(max(nz, -1.0), 1.0)), np.arctan2(ny, nx_)])
     p, JTJ, rss = _planar_gauss_newton(R10, u, ang, X0, x1, k, iterations, u_prior, u_w, n_prior, n_w)
     s2 = rss / max(2 * X0.shape[0] - k, 1)
-    cov_full = np.linalg.pinv(JTJ) * s2
+    Ainv = np.linalg.pinv(JTJ)
+    cov_full = Ainv * s2
     R_new = _exp(p[:3]) @ R10
+    # The solution's sensitivity to the normal prior: the prior's residual (n - n_prior) n_w enters
+    # J^T r as -dn^T n_w^2 n_prior, so d p / d n_prior = A^-1 [0; dn^T n_w^2] (linear least squares,
+    # at the last linearisation). Its rotation rows move R10 on the left; R_c0c1 = R10^T then moves
+    # by minus that on its right, which for a pair's small rotation is minus its rotation vector.
+    sens = np.zeros((3, 3))
+    if k == 8 and n_w > 0.0:
+        a0, a1 = ang[0] + p[6], ang[1] + p[7]
+        dn = np.array([[np.cos(a0) * np.cos(a1), -np.sin(a0) * np.sin(a1)],
+                       [np.cos(a0) * np.sin(a1), np.sin(a0) * np.cos(a1)],
+                       [-np.sin(a0), 0.0]])
+        sens = -(R_new.T @ np.ascontiguousarray(Ainv[0:3, 6:8]) @ np.ascontiguousarray(dn.T)) * (n_w * n_w)
     # The perturbation is on the left of R10 (R10 = R_c1c0); the caller wants the covariance of
     # R_c0c1 = R10^T, whose right perturbation is -R10^T dtheta: same covariance rotated by R10^T.
     cov_rot = R_new.T @ np.ascontiguousarray(cov_full[:3, :3]) @ R_new
     a0, a1 = (ang[0] + p[6], ang[1] + p[7]) if k == 8 else (ang[0], ang[1])
     n_new = np.array([np.sin(a0) * np.cos(a1), np.sin(a0) * np.sin(a1), np.cos(a0)])
-    return R_new, u + p[3:6], n_new, cov_rot, s2
+    return R_new, u + p[3:6], n_new, cov_rot, s2, sens
 
 
 def _parallax_px(x0: np.ndarray, x1: np.ndarray, prior10: np.ndarray, f: float) -> float:
@@ -307,8 +331,8 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
     if motionless:
         u = np.zeros(3)
     R10_h = R10
-    R10, u, nrm, cov, rms = refine_planar(R10, u, nrm, X0, x1[inl], u_prior=prior, pixel_sigma=0.3 / f,
-                                          n_prior=npr, rotation_only=motionless)
+    R10, u, nrm, cov, rms, sens = refine_planar(R10, u, nrm, X0, x1[inl], u_prior=prior, pixel_sigma=0.3 / f,
+                                                n_prior=npr, rotation_only=motionless)
     if test_translation and not motionless and inl.sum() > 20 and np.linalg.norm(u) * f < 2.0:
         # Is the translation there at all? A pure rotation explains the tracks of a camera that does
         # not move (a vehicle on the ground with its motors running, which the IMU's still detector
@@ -320,11 +344,11 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
         # from 0.044-0.047 to 0.046-0.049 deg).
         k_full = planar_parameters(u)
         dof_f = 2 * int(inl.sum()) - k_full
-        R10_r, _, _, cov_r, rms_r = refine_planar(R10_h, np.zeros(3), nrm, X0, x1[inl], pixel_sigma=0.3 / f,
-                                                  rotation_only=True, iterations=2)
+        R10_r, _, _, cov_r, rms_r, _ = refine_planar(R10_h, np.zeros(3), nrm, X0, x1[inl], pixel_sigma=0.3 / f,
+                                                     rotation_only=True, iterations=2)
         rss_f, rss_r = rms**2 * dof_f, rms_r**2 * (dof_f + k_full - 3)
         if rss_f > 0 and (rss_r - rss_f) / (k_full - 3) / (rss_f / dof_f) < F_TRANSLATION_1PCT:
-            R10, u, cov, rms = R10_r, np.zeros(3), cov_r, rms_r
+            R10, u, cov, rms, sens = R10_r, np.zeros(3), cov_r, rms_r, np.zeros((3, 3))
     method = "homography"
     inlier_ratio = inl.sum() / n
     if try_essential and not motionless and inlier_ratio < 0.3 and n >= 60 and _parallax_px(x0, x1, prior10, f) > 2.0:
@@ -335,5 +359,8 @@ def rotation_from_flow(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, dist: 
                 R10, inl, method = R_e, pmask.ravel().astype(bool), "essential"
                 cov = np.eye(3) * (1.0 / f) ** 2 / max(ok, 1)
                 rms = float("nan")
-    return FlowRotation(R10.T, cov, n, int(inl.sum()), float(rms * f), method, u if method == "homography" else None)
+    planar = method == "homography"
+    held = planar and npr is not None and bool(np.any(sens))
+    return FlowRotation(R10.T, cov, n, int(inl.sum()), float(rms * f), method, u if planar else None,
+                        normal_prior if held else None, sens if held else None)
 

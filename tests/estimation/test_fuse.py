@@ -586,3 +586,27 @@ def test_a_turn_about_the_vertical_in_a_hover_tells_the_accelerometer_bias_from_
     # Gusts (0.25 m/s^2 held for half-seconds) leave it looser than the gate: refused.
     t_ns, f, R, _ = _spin(30.0, 0.25)
     assert accel_bias_from_spin(t_ns, f, R, np.zeros(t_ns.size, bool)) is None
+
+
+def test_the_flow_pairs_are_re_linearised_about_the_filters_vertical():
+    """normal_corrected_flow adds d r / d n (down - n_prior) to each pair that recorded a normal prior,
+    down taken from the attitude at the pair's start, and leaves the others (and flows without
+    sensitivities) alone."""
+    from pipeline.estimation.fuse import normal_corrected_flow
+    from pipeline.so3 import quat_from_rotvec, quat_to_matrix
+
+    t = np.arange(0, 1_000_000_000, 5_000_000, dtype=np.int64)
+    tilt = np.radians([0.5, -0.3, 20.0])  # a heading as well: only the vertical matters
+    R = np.tile(quat_to_matrix(quat_from_rotvec(tilt)), (t.size, 1, 1))
+    down = -R[0, 2, :]
+    S = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-0.0025, 0.0015, 0.0]])
+    flow = {"t0_ns": np.array([0, 50_000_000, 100_000_000]), "rotvec": np.zeros((3, 3)),
+            "normal_prior": np.array([[0.0, 0.0, -1.0], [np.nan] * 3, [0.01, 0.0, -1.0]]),
+            "normal_sensitivity": np.stack([S, S, S])}
+    out = normal_corrected_flow(flow, t, R)
+    assert np.allclose(out["rotvec"][0], S @ (down - [0.0, 0.0, -1.0]))
+    assert np.allclose(out["rotvec"][1], 0.0)
+    assert np.allclose(out["rotvec"][2], S @ (down - [0.01, 0.0, -1.0]))
+    assert abs(out["rotvec"][0, 2]) > 1e-6
+    plain = {k: v for k, v in flow.items() if k != "normal_sensitivity"}
+    assert normal_corrected_flow(plain, t, R) is plain

@@ -200,3 +200,27 @@ def test_the_keyframe_fits_normal_equations_are_a_numerical_jacobians(k):
     assert rss == pytest.approx(float(r @ r), rel=1e-12)
     np.testing.assert_allclose(JTJ, J.T @ J, rtol=1e-6, atol=1e-8 * np.abs(J.T @ J).max())
     np.testing.assert_allclose(JTr, J.T @ r, rtol=1e-6, atol=1e-8 * np.abs(J.T @ r).max())
+
+
+@pytest.mark.parametrize("noise_px", [0.0, 0.05])
+def test_the_rotations_sensitivity_to_the_normal_prior_re_linearises_the_pair(noise_px):
+    """A frame pair's fit holds the ground's normal near its prior (the plane barely shows over 50 ms),
+    so a tilted prior moves the rotation, about the optical axis most in forward flight. The recorded
+    sensitivity predicts that move: fitted with a prior 1.2 deg off, then corrected by d r / d n times
+    the prior's error, the pair gives what the fit with the true normal gives."""
+    rng = np.random.default_rng(5)
+    u0, u1, R10 = planar_pair(rng, (0.3, -0.2, 0.5), t=(0.15, 0.05, 0.0), noise_px=noise_px)  # t/d 0.005
+    n_true = np.array([0.0, 0.0, 1.0])
+    n_bad = quat_to_matrix(quat_from_rotvec(np.radians([1.0, -0.6, 0.0]))) @ n_true
+    good = rotation_from_flow(u0, u1, K, DIST, R10.T, normal_prior=n_true)
+    bad = rotation_from_flow(u0, u1, K, DIST, R10.T, normal_prior=n_bad)
+    assert bad.normal_sensitivity is not None and np.allclose(bad.normal_prior, n_bad)
+    r_good, r_bad = matrix_to_rotvec(good.R_c0c1), matrix_to_rotvec(bad.R_c0c1)
+    moved = r_bad - r_good
+    assert np.degrees(abs(moved[2])) > 2e-4  # the prior's error does reach the rotation
+    corrected = r_bad + bad.normal_sensitivity @ (n_true - n_bad)
+    assert np.degrees(np.linalg.norm(corrected - r_good)) < 0.1 * np.degrees(np.linalg.norm(moved))
+    # Without a normal prior, or without translation, there is nothing to re-linearise.
+    assert rotation_from_flow(u0, u1, K, DIST, R10.T).normal_sensitivity is None
+    s0, s1, S10 = planar_pair(rng, (0.3, -0.2, 0.5), t=(0.0, 0.0, 0.0))
+    assert rotation_from_flow(s0, s1, K, DIST, S10.T, normal_prior=n_true, motionless=True).normal_sensitivity is None
