@@ -746,7 +746,12 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                 # different things (accelerations; the camera attitude's tilt error). Gravity's is
                 # widened where the two disagree: rotor drag in gusts passes every gate and put
                 # 2-3 sigma into it on drag_wind flights (0.06-0.14 m/s^2), never the camera's.
-                widened = disagreement_scale((found[0], found[1]), from_camera)
+                # Judged across the vertical (body x, y, as the turns' estimate below): along it both
+                # are loose (gravity's 0.1-0.13 m/s^2) and agree, and its degree of freedom only
+                # dilutes the ratio (drag_wind 73: 1.86 over three, 2.78 over x, y, whose differences
+                # are 1.7 and 1.6 sigma).
+                widened = disagreement_scale((found[0][:2], found[1][:2, :2]),
+                                             (from_camera[0][:2], from_camera[1][:2, :2]))
                 ba0, P_ba = combine_estimates((found[0], widened * found[1]), from_camera)
         spin = accel_bias_from_spin(t_ns, accel, quat_to_matrix(q_imu), still)
         spin_widened = None
