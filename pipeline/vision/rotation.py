@@ -119,6 +119,16 @@ def _plane_normal_equations(R, uu, nn, dn, X0, x1, k, JTJ, JTr, jacobian):
 
 
 @numba.njit(cache=True)
+def _normal_and_tangents(a0: float, a1: float) -> tuple[np.ndarray, np.ndarray]:
+    """The unit normal at polar angles (a0, a1) and its derivatives along them (3, 2)."""
+    nn = np.array([np.sin(a0) * np.cos(a1), np.sin(a0) * np.sin(a1), np.cos(a0)])
+    dn = np.array([[np.cos(a0) * np.cos(a1), -np.sin(a0) * np.sin(a1)],
+                   [np.cos(a0) * np.sin(a1), np.sin(a0) * np.cos(a1)],
+                   [-np.sin(a0), 0.0]])
+    return nn, dn
+
+
+@numba.njit(cache=True)
 def _planar_normal_equations(p, R10, u, ang, X0, x1, k, u_prior, u_w, n_prior, n_w, JTJ, JTr, jacobian=True):
     """J^T J and J^T r of refine_planar's residual at p (k parameters: rotation perturbed on the
     left, u, the normal's angles), accumulated point by point without forming J; returns the pixel
@@ -129,11 +139,7 @@ def _planar_normal_equations(p, R10, u, ang, X0, x1, k, u_prior, u_w, n_prior, n
     for r in range(3):
         for c in range(3):
             R[r, c] = E[r, 0] * R10[0, c] + E[r, 1] * R10[1, c] + E[r, 2] * R10[2, c]
-    a0, a1 = ang[0] + (p[6] if k == 8 else 0.0), ang[1] + (p[7] if k == 8 else 0.0)
-    nn = np.array([np.sin(a0) * np.cos(a1), np.sin(a0) * np.sin(a1), np.cos(a0)])
-    dn = np.array([[np.cos(a0) * np.cos(a1), -np.sin(a0) * np.sin(a1)],
-                   [np.cos(a0) * np.sin(a1), np.sin(a0) * np.cos(a1)],
-                   [-np.sin(a0), 0.0]])
+    nn, dn = _normal_and_tangents(ang[0] + (p[6] if k == 8 else 0.0), ang[1] + (p[7] if k == 8 else 0.0))
     uu = np.array([u[0] + p[3], u[1] + p[4], u[2] + p[5]])
     rss = _plane_normal_equations(R, uu, nn, dn, X0, x1, k, JTJ, JTr, jacobian)
     if not jacobian:
@@ -231,7 +237,8 @@ _ZERO3 = np.zeros(3)
 @numba.njit(cache=True)
 def _planar_fit(R10, u, n, X0, x1, k, iterations, u_prior, u_w, n_prior, n_w):
     """refine_planar's work in numba (its glue in numpy, the normal's angles, the pseudo-inverse and
-    the covariance's rotation, was 0.13 of its 0.2 ms): (R10, u, n, the rotation's covariance, s^2)."""
+    the covariance's rotation, was 0.13 of its 0.2 ms): (R10, u, n, the rotation's covariance, s^2,
+    the rotation's sensitivity to the normal prior)."""
     norm = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
     nz, ny, nx_ = (n[2] / norm, n[1] / norm, n[0] / norm) if norm > 0 else (1.0, 0.0, 0.0)
     ang = np.array([np.arccos(min(max(nz, -1.0), 1.0)), np.arctan2(ny, nx_)])
@@ -244,18 +251,14 @@ def _planar_fit(R10, u, n, X0, x1, k, iterations, u_prior, u_w, n_prior, n_w):
     # J^T r as -dn^T n_w^2 n_prior, so d p / d n_prior = A^-1 [0; dn^T n_w^2] (linear least squares,
     # at the last linearisation). Its rotation rows move R10 on the left; R_c0c1 = R10^T then moves
     # by minus that on its right, which for a pair's small rotation is minus its rotation vector.
+    a0, a1 = (ang[0] + p[6], ang[1] + p[7]) if k == 8 else (ang[0], ang[1])
+    n_new, dn = _normal_and_tangents(a0, a1)
     sens = np.zeros((3, 3))
     if k == 8 and n_w > 0.0:
-        a0, a1 = ang[0] + p[6], ang[1] + p[7]
-        dn = np.array([[np.cos(a0) * np.cos(a1), -np.sin(a0) * np.sin(a1)],
-                       [np.cos(a0) * np.sin(a1), np.sin(a0) * np.cos(a1)],
-                       [-np.sin(a0), 0.0]])
         sens = -(R_new.T @ np.ascontiguousarray(Ainv[0:3, 6:8]) @ np.ascontiguousarray(dn.T)) * (n_w * n_w)
     # The perturbation is on the left of R10 (R10 = R_c1c0); the caller wants the covariance of
     # R_c0c1 = R10^T, whose right perturbation is -R10^T dtheta: same covariance rotated by R10^T.
     cov_rot = R_new.T @ np.ascontiguousarray(cov_full[:3, :3]) @ R_new
-    a0, a1 = (ang[0] + p[6], ang[1] + p[7]) if k == 8 else (ang[0], ang[1])
-    n_new = np.array([np.sin(a0) * np.cos(a1), np.sin(a0) * np.sin(a1), np.cos(a0)])
     return R_new, u + p[3:6], n_new, cov_rot, s2, sens
 
 
