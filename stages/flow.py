@@ -24,7 +24,8 @@ from stages.common import file_digest, flight_key, flight_logs, is_current, load
 
 FLOW_UNITS = {"t0_ns": "ns", "t1_ns": "ns", "rx": "rad", "ry": "rad", "rz": "rad", "residual_px": "px",
               "gyro_disagreement_deg": "deg", **{f"cov_{a}{b}": "rad^2" for a in "xyz" for b in "xyz"},
-              **{f"normal_{a}": "1" for a in "xyz"}, **{f"dr_dn_{a}{b}": "rad" for a in "xyz" for b in "xyz"}}
+              **{f"normal_{a}": "1" for a in "xyz"}, **{f"dr_dn_{a}{b}": "rad" for a in "xyz" for b in "xyz"},
+              **{f"translation_{a}": "1" for a in "xyz"}}
 KEYFRAME_UNITS = FLOW_UNITS | {"up_x": "1", "up_y": "1", "up_z": "1", "parallax": "1",
                                **{f"up_cov_{a}{b}": "rad^2" for a in "xyz" for b in "xyz"}}
 
@@ -178,6 +179,9 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
         cols[f"normal_{a_}"] = res.normal_prior[:, i]
         for j, b_ in enumerate("xyz"):
             cols[f"dr_dn_{a_}{b_}"] = res.normal_sensitivity[:, i, j]
+    for i, a_ in enumerate("xyz"):
+        # The camera's displacement over the pair over its distance to the ground (u = t/d, -R_bc u).
+        cols[f"translation_{a_}"] = res.translation[:, i]
 
     summary = {
         "pairs": int(res.ok.size), "ok": int(res.ok.sum()),
@@ -189,6 +193,7 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
         "time_offset_estimate_sigma_s": None if not np.isfinite(res.time_offset_sigma_s) else res.time_offset_sigma_s,
         "camera_yaml_timeshift_s": model.timeshift_s, "tilt_prior": tilt is not None,
         "optical_axis_body": [float(v) for v in model.R_body_cam[:, 2]],  # the camera's z axis in the body frame
+        "camera_position_body_m": [float(v) for v in model.position_body_m],  # its optical centre [m]
         "undecodable_frames": len(undecodable),
         "vignetting_log_coeffs": res.vignetting,  # the flight's (stage: one first pass): log V = a x^2 + b y^2 + c r^4 (pipeline.vision.vignetting)
         "frame": "body FLU; rotation vector of R_b0b1 (body at t1 relative to body at t0); times on the IMU clock",

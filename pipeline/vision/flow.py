@@ -25,6 +25,9 @@ class CameraModel:
     dist: np.ndarray
     R_body_cam: np.ndarray  # camera -> body rotation (from T_cam_imu)
     timeshift_s: float = 0.0  # t_imu = t_cam + timeshift
+    # The camera's optical centre in the body frame [m] (from T_cam_imu): the lever arm between what
+    # the flow's translation sees and what the accelerometer feels.
+    position_body_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     @staticmethod
     def from_camchain(cam: dict) -> "CameraModel":
@@ -33,7 +36,8 @@ class CameraModel:
         d = list(cam.get("distortion_coeffs") or [])
         dist = np.array((d + [0.0] * 5)[:5] if cam.get("distortion_model", "radtan") in ("radtan", "plumb_bob") else [0.0] * 5)
         T = np.asarray(cam.get("T_cam_imu") if cam.get("T_cam_imu") is not None else np.eye(4), dtype=float)
-        return CameraModel(K, dist, T[:3, :3].T, float(cam.get("timeshift_cam_imu") or 0.0))
+        # T_cam_imu maps body points into the camera: the camera's centre is where it maps to 0.
+        return CameraModel(K, dist, T[:3, :3].T, float(cam.get("timeshift_cam_imu") or 0.0), -T[:3, :3].T @ T[:3, 3])
 
 
 @dataclass
@@ -138,6 +142,11 @@ class FlowResult:
     # the pairs about its own vertical (pipeline.estimation.fuse.normal_corrected_flow).
     normal_prior: np.ndarray | None = None
     normal_sensitivity: np.ndarray | None = None
+    # The camera's displacement over each pair divided by its distance to the ground plane at t0, in the
+    # body frame at t1 (n, 3) [1]: the plane fit's t/d (zero where the fit found no translation, NaN
+    # where there was no plane fit). Times the distance it is the camera's metric displacement: the
+    # fuse stage takes accelerations from it (pipeline.estimation.kinematics).
+    translation: np.ndarray | None = None
 
 
 def _predictor(model: CameraModel, R_c0c1: np.ndarray, u: np.ndarray | None = None,
@@ -477,7 +486,8 @@ def finish_flow(rows: list[tuple[int, int, object]], model: CameraModel, gyro: G
         cov = cfg.cov_scale * np.array([R_bc @ r[2].cov @ R_bc.T for r in rows]).reshape(n, 3, 3)
     # Each fit's t/d (camera frame; zero where the fit has none): its z part is the zoom, its size the
     # translation that trades with the rotation.
-    u = np.array([r[2].u if r[2].u is not None else np.zeros(3) for r in rows], dtype=np.float64).reshape(n, 3)
+    u_fit = np.array([r[2].u if r[2].u is not None else np.full(3, np.nan) for r in rows], dtype=np.float64).reshape(n, 3)
+    u = np.nan_to_num(u_fit)
     zoom = np.abs(u[:, 2])
     across = R_bc @ np.diag([1.0, 1.0, 0.0]) @ R_bc.T  # the camera's x and y axes, in the body frame
     cov = cov + (np.radians(cfg.zoom_error_deg) * zoom)[:, None, None] ** 2 * across[None]
@@ -535,7 +545,7 @@ def finish_flow(rows: list[tuple[int, int, object]], model: CameraModel, gyro: G
     return FlowResult(t0, t1, rotvec, cov, tracks, inliers, resid, method, ok, reason, float(offset), float(est),
                       float(est_sigma), source, disagreement, axial_ok, keyframes, flattened=flattened,
                       vignetting=[[float(c) for c in v] for v in sorted(spans)], normal_prior=normal_prior,
-                      normal_sensitivity=normal_sensitivity)
+                      normal_sensitivity=normal_sensitivity, translation=-(u_fit @ R_bc.T))
 
 
 def gyro_disagreement_deg(gyro: GyroAttitude | None, t0: np.ndarray, t1: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
