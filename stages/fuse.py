@@ -49,7 +49,9 @@ def noise_request(noise_file: Path | None = None, datasheet: str | None = None,
 def flow_measurements(table: pa.Table) -> dict:
     """flow.parquet (its table) as the filter takes it: t0_ns, t1_ns, rotvec (n, 3), cov (n, 3, 3), ok (the
     pairs used: ok, and those usable about the optical axis alone, whose covariance is wide across it),
-    axial_ok (those), and optical_axis_body (3,) where the flow stage wrote it; with_keyframes adds
+    axial_ok (those), and where the flow stage wrote them optical_axis_body (3,), normal_prior and
+    normal_sensitivity (session 27), translation (n, 3) and camera_position_body_m (3,) (session 28);
+    with_keyframes adds
     the camera's tilt measurements (up_t_ns, up (m, 3), up_cov (m, 3, 3))."""
     fl = table.to_pandas()
     # Both written since session 17.
@@ -60,9 +62,13 @@ def flow_measurements(table: pa.Table) -> dict:
     if "dr_dn_zz" in fl:  # written since session 27
         out["normal_prior"] = fl[[f"normal_{a}" for a in "xyz"]].to_numpy()
         out["normal_sensitivity"] = fl[[f"dr_dn_{a}{b}" for a in "xyz" for b in "xyz"]].to_numpy().reshape(-1, 3, 3)
+    if "translation_z" in fl:  # written since session 28
+        out["translation"] = fl[[f"translation_{a}" for a in "xyz"]].to_numpy()
     meta = json.loads((table.schema.metadata or {}).get(b"flightfuse", b"{}"))
     if meta.get("optical_axis_body") is not None:
         out["optical_axis_body"] = np.asarray(meta["optical_axis_body"], dtype=float)
+    if meta.get("camera_position_body_m") is not None:
+        out["camera_position_body_m"] = np.asarray(meta["camera_position_body_m"], dtype=float)
     return out
 
 

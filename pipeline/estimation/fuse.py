@@ -13,6 +13,7 @@ from pipeline.calib.vibration import gyro_white_in_motion
 from pipeline.constants import GRAVITY
 from pipeline.estimation.ahrs import AhrsConfig, run_ahrs
 from pipeline.estimation.eskf import FilterConfig, FilterOutput, GyroNoise, run_filter
+from pipeline.estimation.kinematics import KinematicAcceleration, kinematic_acceleration
 from pipeline.estimation.smoother import align_heading, combine_two_filters, run_backward, run_forward_backward
 from pipeline.so3 import scipy_rotation, integrate_gyro, interpolate_quaternions, quat_from_matrix, quat_to_matrix, shortest_arc, skew
 
@@ -683,6 +684,22 @@ def disagreement_scale(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np
     return max(1.0, float(d @ np.linalg.solve(a[1] + b[1], d)) / d.size)
 
 
+def kinematic_summary(t_ns: np.ndarray, kin: KinematicAcceleration | None) -> dict | None:
+    """metrics.json's account of the acceleration taken out of gravity's specific force: its spans (start
+    and stop from the record's start [s], pairs, the distance scale and its sigma [m], used), the seconds
+    covered and its RMS there [m/s^2]. None where the flow has no translation (older than session 28)."""
+    if kin is None:
+        return None
+    c = kin.covered
+    return {"spans": [{"start_s": round((sp.start_ns - int(t_ns[0])) * 1e-9, 2),
+                       "stop_s": round((sp.stop_ns - int(t_ns[0])) * 1e-9, 2), "pairs": sp.pairs,
+                       "distance_m": round(sp.distance_m, 3), "sigma_m": round(sp.sigma_m, 3), "used": sp.used}
+                      for sp in kin.spans],
+            "covered_s": round(float(c.sum()) / max(c.size, 1) * (int(t_ns[-1]) - int(t_ns[0])) * 1e-9, 1),
+            "rms_m_s2": [round(float(v), 4) for v in np.sqrt((kin.accel[c] ** 2).mean(axis=0))] if c.any() else None,
+            "frame": "body (FLU)"}
+
+
 def _entry(res) -> tuple:
     P = res.covariances(slice(0, 3))
     sig = np.sqrt(np.maximum(np.stack([P[:, 0, 0], P[:, 1, 1], P[:, 2, 2]], axis=1), 0.0))
@@ -725,15 +742,27 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
             gyro_f = gyro / (1.0 + np.where(gs.applied, gs.scale, 0.0))
             cfg = dataclasses.replace(cfg, flow_scale_error_axes=tuple(float(v) for v in np.where(
                 gs.applied, np.maximum(gs.residual_sigma, SCALE_RESIDUAL_FLOOR), cfg.flow_scale_error)))
+        # The vehicle's own acceleration from the flow's translation, scaled by the accelerometer
+        # (pipeline.estimation.kinematics), taken out of the specific force that every gravity
+        # measurement below reads: in motion it then reads the vertical, not the vertical tilted by
+        # whatever acceleration the gates let through (rotor drag in gusts, a figure-eight's 0.3-0.6
+        # m/s^2 under an attitude that does not follow it). First about the AHRS's smoothed attitude (a
+        # tilt error is a constant of the scale's fit, and the derivative is taken in the world frame),
+        # again below about the first fused passes'.
+        lever = flow.get("camera_position_body_m", np.zeros(3))
+        rough = ar.smoothed if ahrs_config is not None and ar.smoothed is not None else None
+        kin = kinematic_acceleration(t_ns, gyro_f, accel, quat_to_matrix(q_imu) if rough is None else rough.R,
+                                     np.tile(init.bias, (t_ns.size, 1)) if rough is None else rough.bias, flow, lever)
+        accel_g = accel if kin is None or not kin.covered.any() else accel - kin.accel
         # Offline, the forward filter starts from the accelerometer bias the flight's first turns found,
         # the camera's attitude gives (from rest to rest the specific force integrates to gravity; without
         # a motionless end, the camera's vertical at the still start) and a turn about the vertical in a
         # hover gives (re-levelled with it): its prior twice their covariance, as those data are used again.
-        found = accel_bias_from_flight(t_ns, gyro_f, accel, su, cfg, flow)
-        from_camera = accel_bias_from_net_velocity(t_ns, gyro_f, accel, su, cfg, flow)
+        found = accel_bias_from_flight(t_ns, gyro_f, accel_g, su, cfg, flow)
+        from_camera = accel_bias_from_net_velocity(t_ns, gyro_f, accel_g, su, cfg, flow)
         camera_source = "net velocity" if from_camera is not None else None
         if from_camera is None:
-            from_camera = accel_bias_from_camera(t_ns, gyro_f, accel, su, cfg, flow)
+            from_camera = accel_bias_from_camera(t_ns, gyro_f, accel_g, su, cfg, flow)
             camera_source = "still start's vertical" if from_camera is not None else None
         R0_f, ba0, P_ba0, widened = init.R0, None, None, None
         if found is not None or from_camera is not None:
@@ -753,7 +782,7 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                 widened = disagreement_scale((found[0][:2], found[1][:2, :2]),
                                              (from_camera[0][:2], from_camera[1][:2, :2]))
                 ba0, P_ba = combine_estimates((found[0], widened * found[1]), from_camera)
-        spin = accel_bias_from_spin(t_ns, accel, quat_to_matrix(q_imu), still)
+        spin = accel_bias_from_spin(t_ns, accel_g, quat_to_matrix(q_imu), still)
         spin_widened = None
         if spin is not None:
             # The turns' estimate across the vertical, from neither gravity's windows in motion nor
@@ -763,7 +792,7 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
             ba0, P_ba = combine_estimates((spin[0], spin_widened * spin[1]), other)
         if ba0 is not None:
             P_ba0 = 2.0 * P_ba
-            R0_f = initialise(t_ns, gyro, accel, truth_q0, su.segs, accel_bias=ba0).R0
+            R0_f = initialise(t_ns, gyro, accel_g, truth_q0, su.segs, accel_bias=ba0).R0
         if widened is not None and widened > 1.0:
             # Gravity's pass disagreed with the camera: its windows carried accelerations that last.
             # Both passes then count a burst of windows once per correlation time, the longer the
@@ -775,10 +804,10 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
         # A motionless end gives the backward pass a prior of its own (tilt from gravity less the bias
         # the start found, gyro bias at rest; any heading, turned onto the forward's afterwards): then
         # the two passes run at once (run_forward_backward). Else it starts from the forward's end.
-        end = motionless_end_prior(t_ns, gyro_f, accel, quat_to_matrix(q_imu[-1]), noise, su.segs, ba0)
+        end = motionless_end_prior(t_ns, gyro_f, accel_g, quat_to_matrix(q_imu[-1]), noise, su.segs, ba0)
 
         def common(cfg: FilterConfig, fl: dict) -> dict:
-            return {"t_ns": t_ns, "gyro": gyro_f, "accel": accel, "noise": noise, "config": cfg, "flow": fl,
+            return {"t_ns": t_ns, "gyro": gyro_f, "accel": accel_g, "noise": noise, "config": cfg, "flow": fl,
                     "still": still, "accel_bias0": ba0, "accel_bias_cov0": P_ba0}
 
         def from_end(cfg: FilterConfig, fl: dict) -> dict:  # the backward pass from the motionless end
@@ -791,7 +820,7 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
             return run_forward_backward(forward, from_end(cfg, flow))
 
         res, bwd = passes(cfg)
-        rho = gravity_residual_correlation(t_ns, accel, res, still, GRAVITY_CORRELATION_LAG_S)
+        rho = gravity_residual_correlation(t_ns, accel_g, res, still, GRAVITY_CORRELATION_LAG_S)
         burst_from = "widening" if cfg.accel_burst_s > 0 else None
         if rho is not None and BURST_S_PER_RHO * (rho - GRAVITY_WHITE_RHO) > cfg.accel_burst_s:
             # What gravity leaves unexplained lasts: accelerations that pass every gate for seconds
@@ -800,22 +829,26 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
             cfg = dataclasses.replace(cfg, accel_burst_s=BURST_S_PER_RHO * (rho - GRAVITY_WHITE_RHO))
             burst_from = "correlation"
             res, bwd = passes(cfg)
+        first = res if bwd is None else combine_two_filters(res, bwd, cfg.accel_tilt_floor_rad)
+        relinearised = None
         if flow.get("normal_sensitivity") is not None:
             # The flow pairs re-linearised about these passes' smoothed vertical, better than the flow
             # stage's AHRS prior (gravity in motion carries the accelerations; keyframe normals only
-            # every 0.25 s in the survey), and both passes run again. Offline, as the priors above: the
-            # forward pass then stands on pairs corrected with the whole record's vertical.
+            # every 0.25 s in the survey). Offline, as the priors above: the forward pass then stands
+            # on pairs corrected with the whole record's vertical.
             rotvec_before = flow["rotvec"]
-            flow = normal_corrected_flow(
-                flow, t_ns, res.R if bwd is None else combine_two_filters(res, bwd, cfg.accel_tilt_floor_rad).R)
+            flow = normal_corrected_flow(flow, t_ns, first.R)
             step = flow["rotvec"] - rotvec_before
             relinearised = {"about": "forward vertical" if bwd is None else "smoothed vertical",
                             "pairs": int(np.isfinite(flow["normal_prior"]).all(axis=1).sum()),
                             "rms_deg": [round(float(v), 5) for v in np.degrees(np.sqrt((step**2).mean(axis=0)))],
                             "frame": "body (FLU)"}
+        # The vehicle's acceleration again, about these passes' attitude and gyro bias.
+        kin = kinematic_acceleration(t_ns, gyro_f, accel, first.R, first.bias, flow, lever)
+        if kin is not None and kin.covered.any():
+            accel_g = accel - kin.accel
+        if relinearised is not None or kin is not None:
             res, bwd = passes(cfg)
-        else:
-            relinearised = None
         out["fused"] = _entry(res)
         info["fused_updates"] = res.updates  # per sample, bit flags (FilterOutput.updates); not JSON
         info["fused"] = {"flow_used": res.flow_used, "flow_rejected": res.flow_rejected, "accel_used": res.accel_used,
@@ -829,6 +862,7 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                          # The flow pairs' step re-linearised about the first passes' vertical, or None
                          # (a flow.parquet older than session 27 recorded no normal prior).
                          "flow_relinearised": relinearised,
+                         "kinematic_acceleration": kinematic_summary(t_ns, kin),
                          # What the filter took the gyro's white noise to be at rest and in motion.
                          "gyro_white_rad_s_sqrt_hz": {"at_rest": noise.white, "in_motion": noise.white_moving}}
         if res.accel_bias is not None and cfg.estimate_accel_bias:
@@ -867,9 +901,9 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
             bwd = run_backward(**from_end(cfg, flow_b))
             bwd = dataclasses.replace(bwd, R=align_heading(bwd.R, res.R[-1]))
         if bwd is None:
-            R_end, b_end, P_end, source = final_prior(t_ns, gyro_f, accel, res, noise, su.segs)
+            R_end, b_end, P_end, source = final_prior(t_ns, gyro_f, accel_g, res, noise, su.segs)
             ba_end = None
-            bwd = run_backward(t_ns, gyro_f, accel, R_end, b_end, P_end, noise, cfg, flow_b, still)
+            bwd = run_backward(t_ns, gyro_f, accel_g, R_end, b_end, P_end, noise, cfg, flow_b, still)
         out["fused_smoothed"] = _entry(combine_two_filters(res, bwd, cfg.accel_tilt_floor_rad))
         info["fused_smoothed"] = {"backward_prior": source, "flow_used_backward": bwd.flow_used,
                                   "flow_rejected_backward": bwd.flow_rejected, "accel_used_backward": bwd.accel_used,

@@ -7,6 +7,7 @@ three seeds each at full length."""
 from __future__ import annotations
 
 import dataclasses
+import shutil
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -67,20 +68,64 @@ def test_fused_beats_the_gyro_and_the_peers_on_every_dynamics(flown):
     assert flow["ok"] >= 0.9 * flow["pairs"]
 
 
-def test_lasting_accelerations_are_told_by_the_gravity_residuals_correlation(flown):
-    """Rotor drag in gusts leaves what gravity does not explain correlated over seconds; the other
-    dynamics leave it about white, and their gravity windows keep counting as independent looks."""
+def test_lasting_accelerations_are_taken_out_by_the_flow_or_told_by_the_gravity_residuals_correlation(flown, tmp_path):
+    """With the vehicle's acceleration from the flow's translation taken out of the specific force,
+    what gravity leaves unexplained is about white on every kind. Without it (a flow.parquet older than
+    session 28), rotor drag in gusts leaves it correlated over seconds, and the gravity windows of a
+    burst count as one look."""
     from pipeline.estimation.fuse import GRAVITY_WHITE_RHO
 
-    kind, _, r, _ = flown
+    kind, _, r, flight = flown
     ab = r["filters"]["fused"]["accel_bias_m_s2"]
-    print(kind, ab["gravity_residual_correlation"], ab["gravity_burst_s"], ab["gravity_burst_from"])
+    kin = r["filters"]["fused"]["kinematic_acceleration"]
+    print(kind, ab["gravity_residual_correlation"], ab["gravity_burst_s"], ab["gravity_burst_from"], kin)
+    assert kin is not None and any(s["used"] for s in kin["spans"]) and kin["covered_s"] > 60.0
+    assert ab["gravity_residual_correlation"] < GRAVITY_WHITE_RHO
     if kind == "drag_wind":
+        for name in ("imu.parquet", "truth.parquet", "keyframes.parquet"):
+            shutil.copy(flight / name, tmp_path / name)
+        table = pq.read_table(flight / "flow.parquet")
+        pq.write_table(table.drop_columns([f"translation_{a}" for a in "xyz"]), tmp_path / "flow.parquet")
+        old = run_fuse(tmp_path, flight.parent / "noise.yaml", out_dir=tmp_path)
+        ab = old["filters"]["fused"]["accel_bias_m_s2"]
+        assert old["filters"]["fused"]["kinematic_acceleration"] is None
         assert ab["gravity_residual_correlation"] > GRAVITY_WHITE_RHO
         assert ab["gravity_burst_s"] > 0 and ab["gravity_burst_from"] in ("correlation", "widening")
     else:
-        assert ab["gravity_residual_correlation"] < GRAVITY_WHITE_RHO
         assert ab["gravity_burst_s"] == 0 and ab["gravity_burst_from"] is None
+
+
+def test_the_flows_translation_gives_the_vehicles_acceleration(flown):
+    """The acceleration from the flow (scaled by the accelerometer about the smoothed attitude) against
+    the truth's, differentiated twice, over the spans it covers."""
+    from scipy.signal import savgol_filter
+
+    from pipeline.estimation.kinematics import kinematic_acceleration
+    from pipeline.so3 import interpolate_quaternions, quat_to_matrix
+    from stages.fuse import flow_measurements
+
+    kind, _, _, flight = flown
+    flow = flow_measurements(pq.read_table(flight / "flow.parquet"))
+    imu = pq.read_table(flight / "imu.parquet").to_pandas()
+    t = imu["t_ns"].to_numpy()
+    att = pq.read_table(flight / "attitude.parquet").to_pandas()
+    att = att[att["estimator"] == "fused_smoothed"]
+    kin = kinematic_acceleration(t, imu[["gyro_x", "gyro_y", "gyro_z"]].to_numpy(), imu[["accel_x", "accel_y", "accel_z"]].to_numpy(),
+                                 quat_to_matrix(att[["qw", "qx", "qy", "qz"]].to_numpy()),
+                                 att[["bias_x", "bias_y", "bias_z"]].to_numpy(), flow, flow["camera_position_body_m"])
+    tr = pq.read_table(flight / "truth.parquet").to_pandas()
+    tt = tr["t_ns"].to_numpy()
+    a_w = savgol_filter(tr[["px", "py", "pz"]].to_numpy(), 41, 3, deriv=2, delta=float(np.median(np.diff(tt))) * 1e-9, axis=0)
+    inside, q = interpolate_quaternions(tt, tr[["qw", "qx", "qy", "qz"]].to_numpy(), t)
+    a_true = np.einsum("nji,nj->ni", quat_to_matrix(q), np.column_stack([np.interp(t[inside], tt, a_w[:, j]) for j in range(3)]))
+    c = kin.covered[inside]
+    err = np.sqrt(((kin.accel[inside][c] - a_true[c]) ** 2).mean(axis=0))
+    size = np.sqrt((a_true[c] ** 2).mean(axis=0))
+    print(kind, "covered", c.mean(), "error", err, "of", size, [(s.distance_m, s.sigma_m, s.used) for s in kin.spans])
+    # Measured (session 28, seed 1 at 10 fps): 66-83 % covered (the still start and the take-off near the
+    # ground, whose scale is not known to 10 %, are not), errors 0.011-0.024 m/s^2 of 0.21-0.54.
+    assert c.mean() > 0.5
+    assert np.all(err < 0.06) and np.all(err < 0.3 * size)
 
 
 def test_the_camera_gives_tilt_updates_and_metrics_count_them(flown):
