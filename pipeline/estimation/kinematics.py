@@ -19,7 +19,7 @@ squares over the span give s (c: the attitude's tilt error times g and the bias,
 span and removed with the means). The climbs and the turns carry the accelerations that fix s; their
 integral of n . v / d changes the distance 100-fold through a climb to 25 m and the scale found at 3.6 m
 stays within 1 % of the truth's on the simulated kinds. Differentiating the noisy pairs is smoothed by
-a Savitzky-Golay filter over SMOOTH_S (scipy), the scale's regression over FIT_SMOOTH_S more (noise in
+a Savitzky-Golay filter over SMOOTH_S, the scale's regression over FIT_SMOOTH_S more (noise in
 the regressor attenuates the slope: a 5-s high-pass, which would also remove c, left 60-80 % of it).
 
 The estimate's error on the simulated kinds is 0.01-0.04 m/s^2 per axis against 0.34-0.74 m/s^2 of
@@ -34,7 +34,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.ndimage import uniform_filter1d
-from scipy.signal import savgol_filter
 from scipy.spatial.transform import Rotation
 
 from pipeline.constants import GRAVITY
@@ -70,6 +69,37 @@ class KinematicAcceleration:
     accel: np.ndarray  # (n, 3)
     covered: np.ndarray  # (n,) bool
     spans: list[FlowSpan]
+
+
+def savitzky_golay(x: np.ndarray, window: int, order: int, deriv: int = 0, delta: float = 1.0) -> np.ndarray:
+    """The Savitzky-Golay filter along axis 0 of ``x`` (m, k): each sample's value (``deriv`` 0) or
+    derivative (1, per ``delta``) from the least-squares polynomial of ``order`` over the odd
+    ``window`` centred on it, and over the first / last window for the samples within half a window
+    of the ends (scipy.signal.savgol_filter's mode "interp", which it equals to 1e-12; Savitzky &
+    Golay, Anal. Chem. 36, 1964). Written here because importing scipy.signal costs a second (it
+    imports scipy.stats), a fifth of a whole `flightfuse fuse` process."""
+    half = window // 2
+    V = np.vander(np.arange(-half, half + 1, dtype=float), order + 1, increasing=True)  # (window, order+1)
+    fit = np.linalg.pinv(V)  # polynomial coefficients from a window's samples
+    weights = fit[deriv] * (1.0 if deriv == 0 else float(np.prod(np.arange(1, deriv + 1))) / delta**deriv)
+    m = x.shape[0]
+    out = np.empty_like(x, dtype=float)
+    # Interior: a correlation with the centre's weights (the windows as a strided view, no copy).
+    windows = np.lib.stride_tricks.sliding_window_view(x, window, axis=0)  # (m - window + 1, k, window)
+    out[half:m - half] = windows @ weights
+    # Ends: the first and last windows' polynomials, evaluated (or differentiated) at their samples.
+    pos = np.arange(-half, half + 1, dtype=float)
+    powers = np.arange(order + 1)
+    if deriv == 0:
+        E = pos[:, None] ** powers[None, :]
+    else:
+        c = np.array([float(np.prod(np.arange(p - deriv + 1, p + 1))) if p >= deriv else 0.0 for p in powers])
+        E = c[None, :] * np.where(powers[None, :] >= deriv, pos[:, None] ** np.maximum(powers - deriv, 0)[None, :], 0.0)
+        E = E / delta**deriv
+    for rows, block in ((slice(0, half), x[:window]), (slice(m - half, m), x[m - window:])):
+        vals = E @ (fit @ block)  # (window, k)
+        out[rows] = vals[:half] if rows.start == 0 else vals[window - half:]
+    return out
 
 
 def _odd(x: float, least: int = 5) -> int:
@@ -161,9 +191,9 @@ def kinematic_acceleration(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray
         # Differentiated in the world frame, where the velocity is smooth: in the body frame it turns
         # with every oscillation of the attitude, and a window's fit of dV/dt + w x V then errs by
         # 0.03 m/s^2 (8-deg oscillations at 1.3 rad/s).
-        A_w = savgol_filter(np.einsum("nij,nj->ni", Rk[idx], V), win, 2, deriv=1, delta=h, axis=0)
-        w_s = savgol_filter(rate[idx], win, 2, axis=0)
-        w_dot = savgol_filter(rate[idx], win, 2, deriv=1, delta=h, axis=0)
+        A_w = savitzky_golay(np.einsum("nij,nj->ni", Rk[idx], V), win, 2, deriv=1, delta=h)
+        w_s = savitzky_golay(rate[idx], win, 2)
+        w_dot = savitzky_golay(rate[idx], win, 2, deriv=1, delta=h)
         lever = np.cross(w_dot, lever_m) + np.cross(w_s, np.cross(w_s, lever_m))
         y = force[idx] - g_body[idx] + lever
         s, sigma = span_scale(A_w, np.einsum("nij,nj->ni", Rk[idx], y), _odd(FIT_SMOOTH_S / h, 1))

@@ -108,3 +108,15 @@ def test_without_the_flows_translation_there_is_no_estimate():
     t_ns, gyro, accel, R, _, flow, _ = _trajectory(duration_s=10.0)
     del flow["translation"]
     assert kinematic_acceleration(t_ns, gyro, accel, R, np.zeros_like(gyro), flow, LEVER) is None
+
+
+def test_the_savitzky_golay_filter_equals_scipys():
+    from scipy.signal import savgol_filter
+
+    from pipeline.estimation.kinematics import savitzky_golay
+
+    x = np.random.default_rng(0).standard_normal((200, 3)).cumsum(axis=0)
+    for window, order, deriv in ((21, 2, 0), (21, 2, 1), (11, 3, 1), (5, 2, 0), (7, 2, 2)):
+        ours = savitzky_golay(x, window, order, deriv=deriv, delta=0.05)
+        theirs = savgol_filter(x, window, order, deriv=deriv, delta=0.05, axis=0)
+        assert np.allclose(ours, theirs, rtol=0, atol=1e-9 * np.abs(theirs).max())
