@@ -14,11 +14,11 @@ and the acceleration in the body frame (the body turning at w under the velocity
 R the attitude (body to world), as dV/dt + w x V in the body frame.
 
 The accelerometer measures f = a_imu + R^T g e_z + b (R body to world): with an attitude R that is good
-to a few tenths of a degree (the first fused passes, combined), R f - g e_z = s R A + c, whose least
-squares over the span give s (c: the attitude's tilt error times g and the bias, near constant over a
-span and removed with the means). The climbs and the turns carry the accelerations that fix s; their
-integral of n . v / d changes the distance 100-fold through a climb to 25 m and the scale found at 3.6 m
-stays within 1 % of the truth's on the simulated kinds. Differentiating the noisy pairs is smoothed by
+to a few tenths of a degree (the fuse stage's AHRS smoothed, then its first fused passes combined),
+R f - g e_z = s R A + c, whose least squares over the span give s (c: the attitude's tilt error times g
+and the bias, near constant over a span and removed with the means). The climbs and the turns carry
+the accelerations that fix s; the integral of n . v / d carried a climb from 4.6 to 25 m with the
+scale constant to 0.5 % against the truth's. Differentiating the noisy pairs is smoothed by
 a Savitzky-Golay filter over SMOOTH_S, the scale's regression over FIT_SMOOTH_S more (noise in
 the regressor attenuates the slope: a 5-s high-pass, which would also remove c, left 60-80 % of it).
 
