@@ -179,7 +179,6 @@ def run_flow(flight: Path, time_offset: str | float = "auto", progress=None, out
         cols[f"normal_{a_}"] = res.normal_prior[:, i]
         for j, b_ in enumerate("xyz"):
             cols[f"dr_dn_{a_}{b_}"] = res.normal_sensitivity[:, i, j]
-    for i, a_ in enumerate("xyz"):
         # The camera's displacement over the pair over its distance to the ground (u = t/d, -R_bc u).
         cols[f"translation_{a_}"] = res.translation[:, i]
 

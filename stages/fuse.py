@@ -51,8 +51,7 @@ def flow_measurements(table: pa.Table) -> dict:
     pairs used: ok, and those usable about the optical axis alone, whose covariance is wide across it),
     axial_ok (those), and where the flow stage wrote them optical_axis_body (3,), normal_prior and
     normal_sensitivity (session 27), translation (n, 3) and camera_position_body_m (3,) (session 28);
-    with_keyframes adds
-    the camera's tilt measurements (up_t_ns, up (m, 3), up_cov (m, 3, 3))."""
+    with_keyframes adds the camera's tilt measurements (up_t_ns, up (m, 3), up_cov (m, 3, 3))."""
     fl = table.to_pandas()
     # Both written since session 17.
     axial = fl["axial_ok"].to_numpy(dtype=bool) if "axial_ok" in fl else np.zeros(len(fl), bool)
