@@ -753,7 +753,7 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
         rough = ar.smoothed if ahrs_config is not None and ar.smoothed is not None else None
         kin = kinematic_acceleration(t_ns, gyro_f, accel, quat_to_matrix(q_imu) if rough is None else rough.R,
                                      np.tile(init.bias, (t_ns.size, 1)) if rough is None else rough.bias, flow, lever)
-        accel_g = accel if kin is None or not kin.covered.any() else accel - kin.accel
+        accel_g = accel if kin is None else accel - kin.accel  # kin.accel is zero where not covered
         # Offline, the forward filter starts from the accelerometer bias the flight's first turns found,
         # the camera's attitude gives (from rest to rest the specific force integrates to gravity; without
         # a motionless end, the camera's vertical at the still start) and a turn about the vertical in a
@@ -829,25 +829,25 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
             cfg = dataclasses.replace(cfg, accel_burst_s=BURST_S_PER_RHO * (rho - GRAVITY_WHITE_RHO))
             burst_from = "correlation"
             res, bwd = passes(cfg)
-        first = res if bwd is None else combine_two_filters(res, bwd, cfg.accel_tilt_floor_rad)
         relinearised = None
-        if flow.get("normal_sensitivity") is not None:
-            # The flow pairs re-linearised about these passes' smoothed vertical, better than the flow
-            # stage's AHRS prior (gravity in motion carries the accelerations; keyframe normals only
-            # every 0.25 s in the survey). Offline, as the priors above: the forward pass then stands
-            # on pairs corrected with the whole record's vertical.
-            rotvec_before = flow["rotvec"]
-            flow = normal_corrected_flow(flow, t_ns, first.R)
-            step = flow["rotvec"] - rotvec_before
-            relinearised = {"about": "forward vertical" if bwd is None else "smoothed vertical",
-                            "pairs": int(np.isfinite(flow["normal_prior"]).all(axis=1).sum()),
-                            "rms_deg": [round(float(v), 5) for v in np.degrees(np.sqrt((step**2).mean(axis=0)))],
-                            "frame": "body (FLU)"}
-        # The vehicle's acceleration again, about these passes' attitude and gyro bias.
-        kin = kinematic_acceleration(t_ns, gyro_f, accel, first.R, first.bias, flow, lever)
-        if kin is not None and kin.covered.any():
-            accel_g = accel - kin.accel
-        if relinearised is not None or kin is not None:
+        if flow.get("normal_sensitivity") is not None or kin is not None:
+            first = res if bwd is None else combine_two_filters(res, bwd, cfg.accel_tilt_floor_rad)
+            if flow.get("normal_sensitivity") is not None:
+                # The flow pairs re-linearised about these passes' smoothed vertical, better than the
+                # flow stage's AHRS prior (gravity in motion carries the accelerations; keyframe normals
+                # only every 0.25 s in the survey). Offline, as the priors above: the forward pass then
+                # stands on pairs corrected with the whole record's vertical.
+                rotvec_before = flow["rotvec"]
+                flow = normal_corrected_flow(flow, t_ns, first.R)
+                step = flow["rotvec"] - rotvec_before
+                relinearised = {"about": "forward vertical" if bwd is None else "smoothed vertical",
+                                "pairs": int(np.isfinite(flow["normal_prior"]).all(axis=1).sum()),
+                                "rms_deg": [round(float(v), 5) for v in np.degrees(np.sqrt((step**2).mean(axis=0)))],
+                                "frame": "body (FLU)"}
+            if kin is not None:
+                # The vehicle's acceleration again, about these passes' attitude and gyro bias.
+                kin = kinematic_acceleration(t_ns, gyro_f, accel, first.R, first.bias, flow, lever)
+                accel_g = accel - kin.accel
             res, bwd = passes(cfg)
         out["fused"] = _entry(res)
         info["fused_updates"] = res.updates  # per sample, bit flags (FilterOutput.updates); not JSON
