@@ -440,6 +440,23 @@ def gravity_residual_correlation(t_ns: np.ndarray, accel: np.ndarray, res, still
     return float((z[:-L] * z[L:]).sum() / pair.sum() / ((z**2).sum() / m.sum()))
 
 
+def flow_outside_still(flow: dict, t_ns: np.ndarray, still: np.ndarray) -> tuple[dict, int]:
+    """The flow pairs with those that lie wholly inside the motionless samples ``still`` (bool, one per
+    sample of ``t_ns``) no longer ok, and how many were ok there.
+
+    Why: where the IMU says the vehicle does not move, the zero-rate updates already hold its rotation
+    at zero, and the pairs there (a camera 0.3 m over the ground on its gear, the ground's image
+    magnified and soft) err one way for the whole still start: 0.0005-0.001 deg a pair on simulated
+    flights with the 0.3-px forward-backward check, which the filter, trusting them above the gyro,
+    turned into 0.03-0.05 deg of heading before take-off."""
+    k0 = np.clip(np.searchsorted(t_ns, flow["t0_ns"]), 0, t_ns.size - 1)
+    k1 = np.clip(np.searchsorted(t_ns, flow["t1_ns"]), 0, t_ns.size - 1)
+    inside = still[k0] & still[k1] & flow["ok"]
+    if not inside.any():
+        return flow, 0
+    return flow | {"ok": flow["ok"] & ~inside}, int(inside.sum())
+
+
 def normal_corrected_flow(flow: dict, t_ns: np.ndarray, R: np.ndarray) -> dict:
     """The flow pairs re-linearised about the vertical of the attitudes ``R`` (n, 3, 3, body to world at
     ``t_ns``): r + (d r / d n) (down_b - n_prior), where the flow stage's fit recorded the ground normal
@@ -733,6 +750,9 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                         "noise_scale_cap": ahrs_config.adapt_cap}
         info["ahrs_smoothed"] = {"method": "Rauch-Tung-Striebel over the forward filter's update epochs"}
     if flow is not None:
+        # The zero-rate updates keep the rotation where the vehicle is motionless; the flow there
+        # is left out (flow_outside_still says why).
+        flow, flow_still = flow_outside_still(flow, t_ns, still)
         cfg = FilterConfig(use_flow=True)
         gs = gyro_scale_from_flow(t_ns, gyro, init.bias, flow)
         gyro_f = gyro
@@ -862,6 +882,8 @@ def estimate_all(t_ns, gyro, accel, noise: GyroNoise, flow: dict | None, truth_q
                          # The flow pairs' step re-linearised about the first passes' vertical, or None
                          # (a flow.parquet older than session 27 recorded no normal prior).
                          "flow_relinearised": relinearised,
+                         # Ok pairs left out because the IMU found the vehicle motionless over them.
+                         "flow_left_out_motionless": flow_still,
                          "kinematic_acceleration": kinematic_summary(t_ns, kin),
                          # What the filter took the gyro's white noise to be at rest and in motion.
                          "gyro_white_rad_s_sqrt_hz": {"at_rest": noise.white, "in_motion": noise.white_moving}}

@@ -84,8 +84,12 @@ class FlowConfig:
     # whole leg, which the filter would integrate as gyro bias. This much times |u| is added to the
     # variance of those two axes for the filter (after the quality flags, which judge the fit alone):
     # where the vehicle translates, tilt comes from gravity and the ground's normal, and the flow
-    # keeps the heading (about the optical axis, which the ambiguity leaves alone).
-    translation_error_deg: float = 6.0
+    # keeps the heading (about the optical axis, which the ambiguity leaves alone). Most of that
+    # fixed part came from tracks the forward-backward check let through at 1 px (TrackerConfig.
+    # fb_threshold_px); at 0.3 px it is 0.08-0.26 deg x |u| (0.18-0.44 before), and on 42 simulated
+    # flights fused summed 7.375 deg at 6 deg, 7.267 at 4, 7.195 at 3, 7.128 at 2, 7.195 at 1 (at
+    # 1 px: 7.576 at 6 deg, 8.761 at 1).
+    translation_error_deg: float = 2.0
     smooth_translation: bool = False  # prior: t/d changes little between pairs (lags when accelerating)
     normal_sigma_deg: float = 3.0  # trust in the tilt prior (gyro drift since the still start)
     # The keyframes' measured ground normals correct the tilt prior of the next frames for this long

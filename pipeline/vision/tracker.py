@@ -45,7 +45,14 @@ class TrackerConfig:
     check_window: int = 11  # the forward-backward check's window
     levels: int = 1  # pyramid levels above the base (with a good prediction, one is enough)
     levels_unpredicted: int = 3
-    fb_threshold_px: float = 1.0
+    # A track whose forward-backward error (the large window forward, the small one back) exceeds this
+    # is dropped. Such tracks are biased, and the same way along the motion: at 1 px, a constant 5 m/s
+    # flight at 25 m rendered by the simulator (no rotation, no distortion) gave pairs whose rotation
+    # across the translation erred by -0.0044 deg on average (0.0046 deg median error); at 0.5 / 0.3 /
+    # 0.1 px by -0.0027 / -0.0015 / -0.0003 (median 0.0036 / 0.0024 / 0.0014). On simulated flights the
+    # fixed part of the rotation-translation trade went from 0.0038 to 0.0016 deg a pair (coupled 42).
+    # 0.2 lost tracks on the lawn (pairs ok 0.95 -> 0.77); 0.3 keeps them (0.94).
+    fb_threshold_px: float = 0.3
     border_px: int = 8
     lk_iterations: int = 10
     lk_epsilon_px: float = 0.01  # Lucas-Kanade stops when its step is below this

@@ -610,3 +610,25 @@ def test_the_flow_pairs_are_re_linearised_about_the_filters_vertical():
     assert abs(out["rotvec"][0, 2]) > 1e-6
     plain = {k: v for k, v in flow.items() if k != "normal_sensitivity"}
     assert normal_corrected_flow(plain, t, R) is plain
+
+
+def test_the_flow_pairs_inside_a_motionless_span_are_left_to_the_zero_rate_updates():
+    """flow_outside_still clears ``ok`` on the pairs whose both ends lie in motionless samples, counts
+    the ok ones it cleared, and leaves pairs that start or end in motion (and the flow dict, when none
+    lies inside) alone."""
+    from pipeline.estimation.fuse import flow_outside_still
+
+    t = np.arange(0, 2_000_000_000, 5_000_000, dtype=np.int64)  # 2 s at 200 Hz
+    still = t < 1_000_000_000  # motionless for the first second
+    t0 = np.arange(0, 1_950_000_000, 50_000_000, dtype=np.int64)
+    flow = {"t0_ns": t0, "t1_ns": t0 + 50_000_000, "ok": np.ones(t0.size, bool)}
+    flow["ok"][3] = False  # a pair the flow stage flagged: not counted
+    out, left_out = flow_outside_still(flow, t, still)
+    inside = (t0 + 50_000_000) < 1_000_000_000
+    assert left_out == int(inside.sum()) - 1
+    assert not out["ok"][inside].any()
+    assert out["ok"][~inside].all()  # the pair straddling the end of the still span, and those after
+    assert flow["ok"][0]  # the caller's dict untouched
+    moving = {**flow, "ok": flow["ok"].copy()}
+    same, none = flow_outside_still(moving, t, np.zeros(t.size, bool))
+    assert same is moving and none == 0
